@@ -1,0 +1,113 @@
+"""The single time-scale distributed observer (paper eqs. 5–6 as corrected in DESIGN.md §1): one AV's step.
+
+    prior_i     = Σ_{j∈N_i} w̃_ij A x̂_{j,k-1|k-1}                           (eq. 5)
+    posterior_i = prior_i + K_i Σ_{j∈N_i} C_jᵀ (y_{j,k} − C_j prior_i)       (eq. 6)
+
+w̃ are AV i's weights renormalised over the neighbours it actually heard from (DESIGN.md §1), so
+W stays row-stochastic on the surviving graph.  Weights and gains may differ per HDV (W_h, K_i^h);
+the estimate is the stacked vector of all N HDV states.  ``observer_step`` is a pure function: the
+in-process simulator and the Zenoh agents both call it, so their estimates agree to rounding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What sensing AV j reports at step k: y = C x + μ, μ ~ N(0, R)."""
+
+    y: np.ndarray
+    C: np.ndarray  # p × Nm
+    R: np.ndarray  # p × p
+
+
+@dataclass(frozen=True)
+class ObserverParams:
+    """Everything an AV needs to run the observer: per-HDV model blocks, weights and gains."""
+
+    av_ids: tuple[str, ...]
+    hdv_ids: tuple[str, ...]
+    A: np.ndarray = field(repr=False)  # (N, m, m)  per-HDV transition
+    W: np.ndarray = field(repr=False)  # (N, n, n)  per-HDV row-stochastic weights (all equal in the paper)
+    K: np.ndarray = field(repr=False)  # (n, N, m, m) per-AV, per-HDV gain blocks
+    hears: np.ndarray = field(repr=False)  # (n, n) bool: [i, j] when i listens to j (i == j included)
+    certificate: float = float("nan")  # spectral radius of the nominal error dynamics, if computed
+
+    @property
+    def n(self) -> int:
+        return len(self.av_ids)
+
+    @property
+    def N(self) -> int:
+        return len(self.hdv_ids)
+
+    @property
+    def m(self) -> int:
+        return self.A.shape[1]
+
+    @property
+    def dim(self) -> int:
+        return self.N * self.m
+
+
+@dataclass(frozen=True)
+class StepResult:
+    prior: np.ndarray
+    posterior: np.ndarray
+    heard: tuple[int, ...]  # AV indices whose estimate entered the prior (i itself included if present)
+    measured: tuple[int, ...]  # AV indices whose measurement entered the update
+    weights: np.ndarray = field(repr=False)  # (N, len(heard)) renormalised weights used
+
+
+def neighbours(params: ObserverParams, i: int) -> tuple[int, ...]:
+    """In-neighbours of AV i in the nominal network (excluding i)."""
+    return tuple(int(j) for j in np.flatnonzero(params.hears[i]) if j != i)
+
+
+def predict(params: ObserverParams, i: int, estimates: Mapping[int, np.ndarray]) -> tuple[np.ndarray, tuple[int, ...], np.ndarray]:
+    """Eq. 5 over the estimates available (keys: AV indices, i itself normally among them)."""
+    N, m = params.N, params.m
+    usable = tuple(sorted(j for j in estimates if params.hears[i, j]))
+    if not usable:
+        raise ValueError(f"AV {params.av_ids[i]} has no estimate to predict from (not even its own)")
+    w = params.W[:, i, list(usable)]  # (N, k)
+    s = w.sum(axis=1, keepdims=True)
+    # an HDV whose every surviving weight is zero (only possible with designed zero weights) falls back
+    # to the plain average of what was heard
+    w = np.where(s > 0, w / np.where(s > 0, s, 1.0), 1.0 / len(usable))
+    X = np.stack([np.asarray(estimates[j], dtype=float).reshape(N, m) for j in usable])  # (k, N, m)
+    mixed = np.einsum("hk,khm->hm", w, X)
+    prior = np.einsum("hab,hb->ha", params.A, mixed).reshape(N * m)
+    return prior, usable, w
+
+
+def update(params: ObserverParams, i: int, prior: np.ndarray, measurements: Mapping[int, Measurement]) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Eq. 6 with the measurements of AV i and its in-neighbours (others are ignored)."""
+    N, m = params.N, params.m
+    allowed = set(neighbours(params, i)) | {i}
+    used = tuple(sorted(j for j in measurements if j in allowed))
+    if not used:
+        return prior.copy(), used
+    g = np.zeros(N * m)
+    for j in used:
+        meas = measurements[j]
+        g += meas.C.T @ (meas.y - meas.C @ prior)
+    post = prior + np.einsum("hab,hb->ha", params.K[i], g.reshape(N, m)).reshape(N * m)
+    return post, used
+
+
+def observer_step(
+    params: ObserverParams,
+    i: int,
+    estimates: Mapping[int, np.ndarray],
+    measurements: Mapping[int, Measurement],
+) -> StepResult:
+    """One step of AV i: ``estimates`` are posteriors of step k−1 (own and heard), ``measurements`` of step k."""
+    prior, heard, w = predict(params, i, estimates)
+    post, measured = update(params, i, prior, measurements)
+    return StepResult(prior, post, heard, measured, w)

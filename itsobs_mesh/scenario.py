@@ -1,0 +1,646 @@
+"""Scenario files: typed, frozen dataclasses and a TOML loader that validates every field.
+
+A scenario says which HDVs exist and how they move, which AVs measure what, the AV network and its
+weights, and which faults happen when.  ``load_scenario(path)`` either returns a fully validated
+``Scenario`` or raises ``ScenarioError`` naming the file, the field and what was expected.
+
+Schema (see deploy/scenarios/*.toml for complete examples)::
+
+    [scenario]  name, steps, seed, dt
+    [model]     kind = "nca-paper"|"ncv"|"nca"|"singer" (+ q | tau, sigma_a),
+                input = {kind="uniform", low, high} | {kind="gaussian", sigma}
+    [[hdv]]     id, initial = [m numbers] (optional)
+    [[av]]      id, position = [x, y] (optional), sensors = [{hdv, measure, sigma}]
+                measure = "position" | "full" | [state indices]
+    [network]   directed, links = [[u, v], ...], weights = "random"|"uniform"|"designed"|{av = {nbr = w}},
+                weight_seed
+    [[fault]]   at, kind, and per kind: link = [u, v] (+ direction), av, avs, p, ms
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from itsobs_mesh.models import MODEL_KINDS, MODEL_PARAMS, MotionModel, make_model
+
+FAULT_KINDS = (
+    "link-down",
+    "link-up",
+    "kill",
+    "pause",
+    "resume",
+    "restart",
+    "loss",
+    "delay",
+    "partition",
+    "heal",
+)
+_LINK_FAULTS = ("link-down", "link-up", "loss", "delay")
+_AV_FAULTS = ("kill", "pause", "resume", "restart")
+WEIGHT_MODES = ("random", "uniform", "designed")
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; the message names the file, the field and what was expected."""
+
+    def __init__(self, source: str, fieldname: str, message: str):
+        self.source = source
+        self.field = fieldname
+        self.detail = message
+        super().__init__(f"{source}: {fieldname}: {message}")
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    kind: str  # "uniform" | "gaussian"
+    low: float = -1.0
+    high: float = 1.0
+    sigma: float = 1.0
+
+    @property
+    def variance(self) -> float:
+        if self.kind == "uniform":
+            return (self.high - self.low) ** 2 / 12.0
+        return self.sigma**2
+
+    @property
+    def mean(self) -> float:
+        return 0.5 * (self.low + self.high) if self.kind == "uniform" else 0.0
+
+    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        if self.kind == "uniform":
+            return rng.uniform(self.low, self.high, size)
+        return rng.normal(0.0, self.sigma, size)
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    kind: str
+    params: tuple[tuple[str, float], ...] = ()
+    input: InputSpec = InputSpec("uniform")
+
+    def build(self, dt: float) -> MotionModel:
+        return make_model(self.kind, dt, **dict(self.params))
+
+
+@dataclass(frozen=True)
+class HdvSpec:
+    id: str
+    initial: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    hdv: str
+    indices: tuple[int, ...]  # measured state indices of that HDV's block
+    sigma: float
+    measure: str = "position"  # as written: "position" | "full" | "indices"
+
+
+@dataclass(frozen=True)
+class AvSpec:
+    id: str
+    sensors: tuple[SensorSpec, ...] = ()
+    position: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    directed: bool
+    links: tuple[tuple[str, str], ...]
+    weights: str | tuple[tuple[str, tuple[tuple[str, float], ...]], ...] = "random"
+    weight_seed: int = 0
+
+    @property
+    def weight_table(self) -> dict[str, dict[str, float]] | None:
+        if isinstance(self.weights, str):
+            return None
+        return {i: dict(row) for i, row in self.weights}
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    at: int
+    kind: str
+    link: tuple[str, str] | None = None
+    direction: str = "both"  # "both" | "forward" (u -> v only)
+    av: str | None = None
+    avs: tuple[str, ...] = ()
+    p: float = 0.0
+    ms: float = 0.0
+
+    def describe(self) -> str:
+        if self.link is not None:
+            u, v = self.link
+            arrow = "->" if self.direction == "forward" else "<->"
+            extra = f" p={self.p:g}" if self.kind == "loss" else f" {self.ms:g} ms" if self.kind == "delay" else ""
+            return f"{self.kind} {u}{arrow}{v}{extra}"
+        if self.av is not None:
+            return f"{self.kind} {self.av}"
+        return f"{self.kind} {{{', '.join(self.avs)}}}"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    steps: int
+    seed: int
+    dt: float
+    model: ModelSpec
+    hdvs: tuple[HdvSpec, ...]
+    avs: tuple[AvSpec, ...]
+    network: NetworkSpec
+    faults: tuple[FaultSpec, ...] = ()
+    source: str = "<memory>"
+
+    @property
+    def av_ids(self) -> tuple[str, ...]:
+        return tuple(a.id for a in self.avs)
+
+    @property
+    def hdv_ids(self) -> tuple[str, ...]:
+        return tuple(h.id for h in self.hdvs)
+
+    def motion_model(self) -> MotionModel:
+        return self.model.build(self.dt)
+
+    def av(self, av_id: str) -> AvSpec:
+        for a in self.avs:
+            if a.id == av_id:
+                return a
+        raise KeyError(av_id)
+
+    def sensing(self) -> dict[str, tuple[str, ...]]:
+        """HDV id -> AVs whose sensors measure it."""
+        out: dict[str, list[str]] = {h: [] for h in self.hdv_ids}
+        for a in self.avs:
+            for s in a.sensors:
+                if a.id not in out[s.hdv]:
+                    out[s.hdv].append(a.id)
+        return {h: tuple(v) for h, v in out.items()}
+
+    def with_steps(self, steps: int) -> "Scenario":
+        return replace(self, steps=steps)
+
+    def with_seed(self, seed: int) -> "Scenario":
+        return replace(self, seed=seed)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+class _Reader:
+    """Walks one TOML document, turning every problem into a ScenarioError naming the field."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, fieldname: str, message: str) -> ScenarioError:
+        return ScenarioError(self.source, fieldname, message)
+
+    def table(self, doc: dict, key: str, where: str, allowed: set[str], required: bool = True) -> dict:
+        if key not in doc:
+            if required:
+                raise self.fail(f"{where}{key}", "missing table")
+            return {}
+        value = doc[key]
+        if not isinstance(value, dict):
+            raise self.fail(f"{where}{key}", f"expected a table, got {type(value).__name__}")
+        self.keys(value, f"{where}{key}", allowed)
+        return value
+
+    def keys(self, value: dict, where: str, allowed: set[str]) -> None:
+        unknown = sorted(set(value) - allowed)
+        if unknown:
+            raise self.fail(
+                f"{where}.{unknown[0]}", f"unknown key; expected one of {', '.join(sorted(allowed))}"
+            )
+
+    def string(self, value: Any, where: str) -> str:
+        if not isinstance(value, str) or not value:
+            raise self.fail(where, f"expected a non-empty string, got {value!r}")
+        return value
+
+    def ident(self, value: Any, where: str) -> str:
+        s = self.string(value, where)
+        if not all(ch.isalnum() or ch in "-_" for ch in s):
+            raise self.fail(where, f"ids may hold only letters, digits, '-' and '_' (they become Zenoh keys), got {s!r}")
+        return s
+
+    def integer(self, value: Any, where: str, minimum: int | None = None) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(where, f"expected an integer, got {value!r}")
+        if minimum is not None and value < minimum:
+            raise self.fail(where, f"expected an integer ≥ {minimum}, got {value}")
+        return value
+
+    def number(self, value: Any, where: str, positive: bool = False, nonneg: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(where, f"expected a number, got {value!r}")
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.fail(where, f"expected a finite number, got {value!r}")
+        if positive and x <= 0:
+            raise self.fail(where, f"expected a positive number, got {value!r}")
+        if nonneg and x < 0:
+            raise self.fail(where, f"expected a non-negative number, got {value!r}")
+        return x
+
+    def boolean(self, value: Any, where: str) -> bool:
+        if not isinstance(value, bool):
+            raise self.fail(where, f"expected true or false, got {value!r}")
+        return value
+
+    def array(self, value: Any, where: str) -> list:
+        if not isinstance(value, list):
+            raise self.fail(where, f"expected an array, got {value!r}")
+        return value
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file."""
+    p = Path(path)
+    source = str(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(source, "<file>", f"cannot read: {exc.strerror or exc}") from None
+    return parse_scenario(text, source)
+
+
+def parse_scenario(text: str, source: str = "<string>") -> Scenario:
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(source, "<toml>", f"not valid TOML: {exc}") from None
+    return scenario_from_dict(doc, source)
+
+
+def scenario_from_dict(doc: dict, source: str = "<dict>") -> Scenario:
+    r = _Reader(source)
+    r.keys(doc, "<top>", {"scenario", "model", "hdv", "av", "network", "fault"})
+
+    head = r.table(doc, "scenario", "", {"name", "steps", "seed", "dt"})
+    name = r.string(head.get("name", Path(source).stem), "scenario.name")
+    steps = r.integer(head.get("steps", 1000), "scenario.steps", minimum=1)
+    seed = r.integer(head.get("seed", 0), "scenario.seed", minimum=0)
+    dt = r.number(head.get("dt", 0.05), "scenario.dt", positive=True)
+
+    model = _read_model(r, doc, dt)
+    mm = model.build(dt)
+    m = mm.m
+
+    hdvs = _read_hdvs(r, doc, m)
+    hdv_ids = {h.id for h in hdvs}
+    avs = _read_avs(r, doc, hdv_ids, mm)
+    av_ids = [a.id for a in avs]
+    network = _read_network(r, doc, av_ids)
+    faults = _read_faults(r, doc, set(av_ids), network, steps)
+    return Scenario(name, steps, seed, dt, model, hdvs, avs, network, faults, source)
+
+
+def _read_model(r: _Reader, doc: dict, dt: float) -> ModelSpec:
+    allowed = {"kind", "input", "q", "tau", "sigma_a"}
+    t = r.table(doc, "model", "", allowed)
+    kind = r.string(t.get("kind", "nca-paper"), "model.kind")
+    if kind not in MODEL_KINDS:
+        raise r.fail("model.kind", f"expected one of {', '.join(MODEL_KINDS)}, got {kind!r}")
+    params = []
+    for key in ("q", "tau", "sigma_a"):
+        if key in t:
+            if key not in MODEL_PARAMS[kind]:
+                raise r.fail(f"model.{key}", f"model {kind!r} takes no parameter {key!r}"
+                             + (f" (it takes {', '.join(MODEL_PARAMS[kind])})" if MODEL_PARAMS[kind] else ""))
+            params.append((key, r.number(t[key], f"model.{key}", positive=True)))
+    default_input = {"kind": "uniform", "low": -1.0, "high": 1.0} if kind == "nca-paper" else {"kind": "gaussian", "sigma": 1.0}
+    raw = t.get("input", default_input)
+    if not isinstance(raw, dict):
+        raise r.fail("model.input", "expected a table {kind=\"uniform\", low, high} or {kind=\"gaussian\", sigma}")
+    ikind = r.string(raw.get("kind", ""), "model.input.kind")
+    if ikind == "uniform":
+        r.keys(raw, "model.input", {"kind", "low", "high"})
+        low = r.number(raw.get("low", -1.0), "model.input.low")
+        high = r.number(raw.get("high", 1.0), "model.input.high")
+        if not low < high:
+            raise r.fail("model.input.high", f"expected high > low, got low={low:g}, high={high:g}")
+        inp = InputSpec("uniform", low=low, high=high)
+    elif ikind == "gaussian":
+        r.keys(raw, "model.input", {"kind", "sigma"})
+        inp = InputSpec("gaussian", sigma=r.number(raw.get("sigma", 1.0), "model.input.sigma", nonneg=True))
+    else:
+        raise r.fail("model.input.kind", f"expected \"uniform\" or \"gaussian\", got {ikind!r}")
+    spec = ModelSpec(kind, tuple(params), inp)
+    try:
+        spec.build(dt)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise r.fail("model", f"cannot build the model: {exc}") from None
+    return spec
+
+
+def _read_hdvs(r: _Reader, doc: dict, m: int) -> tuple[HdvSpec, ...]:
+    raw = r.array(doc.get("hdv", []), "hdv")
+    if not raw:
+        raise r.fail("hdv", "expected at least one [[hdv]] entry")
+    out, seen = [], set()
+    for k, h in enumerate(raw):
+        where = f"hdv[{k}]"
+        if not isinstance(h, dict):
+            raise r.fail(where, "expected a table")
+        r.keys(h, where, {"id", "initial"})
+        hid = r.ident(h.get("id"), f"{where}.id")
+        if hid in seen:
+            raise r.fail(f"{where}.id", f"duplicate HDV id {hid!r}")
+        seen.add(hid)
+        initial = None
+        if "initial" in h:
+            vals = r.array(h["initial"], f"{where}.initial")
+            if len(vals) != m:
+                raise r.fail(f"{where}.initial", f"expected {m} numbers (the model's state), got {len(vals)}")
+            initial = tuple(r.number(v, f"{where}.initial[{i}]") for i, v in enumerate(vals))
+        out.append(HdvSpec(hid, initial))
+    return tuple(out)
+
+
+def _read_avs(r: _Reader, doc: dict, hdv_ids: set[str], mm: MotionModel) -> tuple[AvSpec, ...]:
+    raw = r.array(doc.get("av", []), "av")
+    if not raw:
+        raise r.fail("av", "expected at least one [[av]] entry")
+    out, seen = [], set()
+    for k, a in enumerate(raw):
+        where = f"av[{k}]"
+        if not isinstance(a, dict):
+            raise r.fail(where, "expected a table")
+        r.keys(a, where, {"id", "sensors", "position"})
+        aid = r.ident(a.get("id"), f"{where}.id")
+        if aid in seen:
+            raise r.fail(f"{where}.id", f"duplicate AV id {aid!r}")
+        if aid in hdv_ids:
+            raise r.fail(f"{where}.id", f"AV id {aid!r} is also an HDV id")
+        seen.add(aid)
+        position = None
+        if "position" in a:
+            pos = r.array(a["position"], f"{where}.position")
+            if len(pos) != 2:
+                raise r.fail(f"{where}.position", f"expected [x, y], got {len(pos)} numbers")
+            position = (r.number(pos[0], f"{where}.position[0]"), r.number(pos[1], f"{where}.position[1]"))
+        sensors = []
+        for s_i, s in enumerate(r.array(a.get("sensors", []), f"{where}.sensors")):
+            sw = f"{where}.sensors[{s_i}]"
+            if not isinstance(s, dict):
+                raise r.fail(sw, "expected a table {hdv, measure, sigma}")
+            r.keys(s, sw, {"hdv", "measure", "sigma"})
+            hdv = r.ident(s.get("hdv"), f"{sw}.hdv")
+            if hdv not in hdv_ids:
+                raise r.fail(f"{sw}.hdv", f"no HDV {hdv!r} in this scenario (HDVs: {', '.join(sorted(hdv_ids))})")
+            measure = s.get("measure", "position")
+            if measure == "position":
+                indices = mm.position_indices
+            elif measure == "full":
+                indices = tuple(range(mm.m))
+            elif isinstance(measure, list):
+                if not measure:
+                    raise r.fail(f"{sw}.measure", "expected at least one state index")
+                indices = tuple(r.integer(x, f"{sw}.measure[{j}]", minimum=0) for j, x in enumerate(measure))
+                bad = [x for x in indices if x >= mm.m]
+                if bad:
+                    raise r.fail(f"{sw}.measure", f"state index {bad[0]} out of range 0..{mm.m - 1} ({', '.join(mm.labels)})")
+                if len(set(indices)) != len(indices):
+                    raise r.fail(f"{sw}.measure", "repeated state index")
+                measure = "indices"
+            else:
+                raise r.fail(f"{sw}.measure", f"expected \"position\", \"full\" or a list of state indices, got {measure!r}")
+            if "sigma" not in s:
+                raise r.fail(f"{sw}.sigma", "missing measurement noise standard deviation")
+            sigma = r.number(s["sigma"], f"{sw}.sigma", positive=True)
+            if any(x.hdv == hdv for x in sensors):
+                raise r.fail(f"{sw}.hdv", f"AV {aid!r} already has a sensor on {hdv!r}; merge them into one")
+            sensors.append(SensorSpec(hdv, tuple(indices), sigma, measure))
+        out.append(AvSpec(aid, tuple(sensors), position))
+    return tuple(out)
+
+
+def _read_link(r: _Reader, value: Any, where: str, av_ids: set[str] | list[str]) -> tuple[str, str]:
+    pair = r.array(value, where)
+    if len(pair) != 2:
+        raise r.fail(where, f"expected a pair [u, v], got {pair!r}")
+    u, v = (r.ident(x, f"{where}[{i}]") for i, x in enumerate(pair))
+    for i, x in enumerate((u, v)):
+        if x not in av_ids:
+            raise r.fail(f"{where}[{i}]", f"no AV {x!r} in this scenario")
+    if u == v:
+        raise r.fail(where, f"a link joins two different AVs, got [{u!r}, {v!r}]")
+    return u, v
+
+
+def _read_network(r: _Reader, doc: dict, av_ids: list[str]) -> NetworkSpec:
+    t = r.table(doc, "network", "", {"directed", "links", "weights", "weight_seed"})
+    directed = r.boolean(t.get("directed", False), "network.directed")
+    links, seen = [], set()
+    for k, pair in enumerate(r.array(t.get("links", []), "network.links")):
+        u, v = _read_link(r, pair, f"network.links[{k}]", av_ids)
+        key = (u, v) if directed else tuple(sorted((u, v)))
+        if key in seen:
+            raise r.fail(f"network.links[{k}]", f"duplicate link [{u!r}, {v!r}]")
+        seen.add(key)
+        links.append((u, v))
+    weight_seed = r.integer(t.get("weight_seed", 0), "network.weight_seed", minimum=0)
+    weights = t.get("weights", "random")
+    if isinstance(weights, str):
+        if weights not in WEIGHT_MODES:
+            raise r.fail("network.weights", f"expected one of {', '.join(WEIGHT_MODES)} or a table, got {weights!r}")
+        wspec: Any = weights
+    elif isinstance(weights, dict):
+        hears = {i: {i} for i in av_ids}
+        for u, v in links:
+            hears[v].add(u)
+            if not directed:
+                hears[u].add(v)
+        rows = []
+        for i, row in weights.items():
+            if i not in hears:
+                raise r.fail(f"network.weights.{i}", f"no AV {i!r} in this scenario")
+            if not isinstance(row, dict):
+                raise r.fail(f"network.weights.{i}", "expected a table {neighbour = weight}")
+            vals = []
+            for j, w in row.items():
+                if j not in hears[i]:
+                    raise r.fail(f"network.weights.{i}.{j}", f"AV {i!r} does not hear {j!r} (no link {j} -> {i})")
+                vals.append((j, r.number(w, f"network.weights.{i}.{j}", nonneg=True)))
+            d = dict(vals)
+            if d.get(i, 0.0) <= 0:
+                raise r.fail(f"network.weights.{i}.{i}", "the self weight w_ii must be positive")
+            total = sum(d.values())
+            if abs(total - 1.0) > 1e-9:
+                raise r.fail(f"network.weights.{i}", f"weights must sum to 1 (row-stochastic W), they sum to {total:.12g}")
+            rows.append((i, tuple(vals)))
+        missing = [i for i in av_ids if i not in weights]
+        if missing:
+            raise r.fail("network.weights", f"no weight row for AV {missing[0]!r}")
+        wspec = tuple(rows)
+    else:
+        raise r.fail("network.weights", f"expected a string or a table, got {weights!r}")
+    return NetworkSpec(directed, tuple(links), wspec, weight_seed)
+
+
+def _read_faults(r: _Reader, doc: dict, av_ids: set[str], net: NetworkSpec, steps: int) -> tuple[FaultSpec, ...]:
+    arcs = set()
+    for u, v in net.links:
+        arcs.add((u, v))
+        if not net.directed:
+            arcs.add((v, u))
+    out = []
+    for k, f in enumerate(r.array(doc.get("fault", []), "fault")):
+        where = f"fault[{k}]"
+        if not isinstance(f, dict):
+            raise r.fail(where, "expected a table")
+        r.keys(f, where, {"at", "kind", "link", "direction", "av", "avs", "p", "ms"})
+        at = r.integer(f.get("at"), f"{where}.at", minimum=0)
+        if at > steps:
+            raise r.fail(f"{where}.at", f"step {at} is after the run's last step {steps}")
+        kind = r.string(f.get("kind"), f"{where}.kind")
+        if kind not in FAULT_KINDS:
+            raise r.fail(f"{where}.kind", f"expected one of {', '.join(FAULT_KINDS)}, got {kind!r}")
+        link = av = None
+        avs: tuple[str, ...] = ()
+        p = ms = 0.0
+        direction = "both"
+        if kind in _LINK_FAULTS:
+            if "link" not in f:
+                raise r.fail(f"{where}.link", f"fault {kind!r} needs link = [u, v]")
+            link = _read_link(r, f["link"], f"{where}.link", av_ids)
+            direction = f.get("direction", "both" if not net.directed else "forward")
+            if direction not in ("both", "forward"):
+                raise r.fail(f"{where}.direction", f"expected \"both\" or \"forward\", got {direction!r}")
+            need = [link] if direction == "forward" else [link, link[::-1]]
+            if not any(a in arcs for a in need) or (direction == "forward" and link not in arcs):
+                raise r.fail(f"{where}.link", f"no link {link[0]} -> {link[1]} in the network")
+            if kind == "loss":
+                p = r.number(f.get("p"), f"{where}.p", nonneg=True)
+                if p > 1:
+                    raise r.fail(f"{where}.p", f"expected a probability in [0, 1], got {p:g}")
+            if kind == "delay":
+                ms = r.number(f.get("ms"), f"{where}.ms", nonneg=True)
+        elif kind in _AV_FAULTS:
+            av = r.ident(f.get("av"), f"{where}.av")
+            if av not in av_ids:
+                raise r.fail(f"{where}.av", f"no AV {av!r} in this scenario")
+        else:  # partition / heal
+            avs = tuple(r.ident(x, f"{where}.avs[{i}]") for i, x in enumerate(r.array(f.get("avs", []), f"{where}.avs")))
+            if not avs:
+                raise r.fail(f"{where}.avs", f"fault {kind!r} needs a non-empty list of AVs")
+            for i, x in enumerate(avs):
+                if x not in av_ids:
+                    raise r.fail(f"{where}.avs[{i}]", f"no AV {x!r} in this scenario")
+        extra = set(f) - {"at", "kind"} - {
+            "link-down": {"link", "direction"}, "link-up": {"link", "direction"}, "loss": {"link", "direction", "p"},
+            "delay": {"link", "direction", "ms"}, "partition": {"avs"}, "heal": {"avs"},
+        }.get(kind, {"av"})
+        if extra:
+            raise r.fail(f"{where}.{sorted(extra)[0]}", f"not a field of fault {kind!r}")
+        out.append(FaultSpec(at, kind, link, direction, av, avs, p, ms))
+    out.sort(key=lambda x: x.at)
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _key(k: str) -> str:
+    return k if all(ch.isalnum() or ch in "-_" for ch in k) else _toml_value(k)
+
+
+def scenario_to_dict(s: Scenario) -> dict:
+    """The scenario as the plain dict its TOML file holds (round-trips through ``scenario_from_dict``)."""
+    model: dict[str, Any] = {"kind": s.model.kind, **dict(s.model.params)}
+    inp = s.model.input
+    model["input"] = (
+        {"kind": "uniform", "low": inp.low, "high": inp.high} if inp.kind == "uniform" else {"kind": "gaussian", "sigma": inp.sigma}
+    )
+    hdvs = []
+    for h in s.hdvs:
+        d: dict[str, Any] = {"id": h.id}
+        if h.initial is not None:
+            d["initial"] = list(h.initial)
+        hdvs.append(d)
+    avs = []
+    for a in s.avs:
+        d = {"id": a.id}
+        if a.position is not None:
+            d["position"] = list(a.position)
+        d["sensors"] = [
+            {"hdv": x.hdv, "measure": x.measure if x.measure != "indices" else list(x.indices), "sigma": x.sigma}
+            for x in a.sensors
+        ]
+        avs.append(d)
+    weights: Any = s.network.weights if isinstance(s.network.weights, str) else {i: dict(row) for i, row in s.network.weights}
+    faults = []
+    for f in s.faults:
+        d = {"at": f.at, "kind": f.kind}
+        if f.link is not None:
+            d["link"] = list(f.link)
+            d["direction"] = f.direction
+        if f.av is not None:
+            d["av"] = f.av
+        if f.avs:
+            d["avs"] = list(f.avs)
+        if f.kind == "loss":
+            d["p"] = f.p
+        if f.kind == "delay":
+            d["ms"] = f.ms
+        faults.append(d)
+    out = {
+        "scenario": {"name": s.name, "steps": s.steps, "seed": s.seed, "dt": s.dt},
+        "model": model,
+        "hdv": hdvs,
+        "av": avs,
+        "network": {"directed": s.network.directed, "links": [list(x) for x in s.network.links],
+                    "weights": weights, "weight_seed": s.network.weight_seed},
+    }
+    if faults:
+        out["fault"] = faults
+    return out
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """Serialise a scenario to TOML text that ``load_scenario`` reads back to an equal scenario."""
+    d = scenario_to_dict(s)
+    lines = ["[scenario]"] + [f"{k} = {_toml_value(v)}" for k, v in d["scenario"].items()]
+    lines += ["", "[model]"] + [f"{k} = {_toml_value(v)}" for k, v in d["model"].items()]
+    for h in d["hdv"]:
+        lines += ["", "[[hdv]]"] + [f"{k} = {_toml_value(v)}" for k, v in h.items()]
+    for a in d["av"]:
+        lines += ["", "[[av]]"] + [f"{k} = {_toml_value(v)}" for k, v in a.items()]
+    net = d["network"]
+    lines += ["", "[network]"]
+    for k in ("directed", "weight_seed"):
+        lines.append(f"{k} = {_toml_value(net[k])}")
+    lines.append("links = [\n" + "".join(f"  {_toml_value(l)},\n" for l in net["links"]) + "]")
+    if isinstance(net["weights"], str):
+        lines.append(f"weights = {_toml_value(net['weights'])}")
+    else:
+        lines += ["", "[network.weights]"] + [f"{_key(i)} = {_toml_value(row)}" for i, row in net["weights"].items()]
+    for f in d.get("fault", []):
+        lines += ["", "[[fault]]"] + [f"{k} = {_toml_value(v)}" for k, v in f.items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,143 @@
+"""In-process reference run: the world and every AV's observer step in one loop, faults at their steps.
+
+Uses the very same ``World`` (truth, sensors), ``FaultState`` (what is delivered) and
+``observer_step`` (the math) as the distributed runtime, so a lockstep run over Zenoh reproduces it.
+Message timing follows DESIGN.md §1: at step k AV j's message carries x̂_{j,k-1|k-1} and y_{j,k}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from itsobs_mesh.design import Design, simple_design
+from itsobs_mesh.faults import FaultState
+from itsobs_mesh.metrics import hdv_errors, is_diverged, mse, phases, steady_state
+from itsobs_mesh.network import Network
+from itsobs_mesh.observer import Measurement, observer_step
+from itsobs_mesh.scenario import Scenario
+from itsobs_mesh.world import World
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    scenario: Scenario
+    design: Design
+    steps: int
+    seed: int
+    mse: np.ndarray = field(repr=False)  # (steps+1, n), NaN where the AV is dead
+    hdv_error: np.ndarray = field(repr=False)  # (steps+1, n, N)
+    estimates: np.ndarray = field(repr=False)  # (steps+1, n, Nm)
+    truth: np.ndarray = field(repr=False)  # (steps+1, Nm)
+    events: tuple[tuple[int, str], ...] = ()
+
+    def diverged(self) -> list[str]:
+        return [av for a, av in enumerate(self.scenario.av_ids) if is_diverged(self.mse[1:, a])]
+
+    def phases(self) -> list[dict]:
+        bounds: dict[int, list[str]] = {}
+        for k, text in self.events:
+            bounds.setdefault(k, []).append(text)
+        return phases(self.mse, self.scenario.av_ids, sorted(bounds.items()), self.steps)
+
+    def summary(self) -> dict:
+        per_av = {}
+        for a, av in enumerate(self.scenario.av_ids):
+            col = self.mse[1:, a]
+            finite = col[np.isfinite(col)]
+            per_av[av] = {
+                "mse_steady": steady_state(col),
+                "mse_final": float(finite[-1]) if finite.size else None,
+                "alive_at_end": bool(np.isfinite(col[-1])),
+            }
+        return {
+            "scenario": self.scenario.name,
+            "steps": self.steps,
+            "seed": self.seed,
+            "design": self.design.method,
+            "spectral_radius": self.design.spectral_radius,
+            "per_av": per_av,
+            "diverged": self.diverged(),
+            "phases": self.phases(),
+            "events": [{"step": k, "event": e} for k, e in self.events],
+        }
+
+
+def simulate(
+    scenario: Scenario,
+    design: Design | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SimulationResult:
+    steps = scenario.steps if steps is None else steps
+    seed = scenario.seed if seed is None else seed
+    design = design or simple_design(scenario)
+    params = design.params(scenario)
+    world = World(scenario, seed)
+    av_ids = scenario.av_ids
+    n, N, dim = params.n, params.N, params.dim
+    base = Network.from_scenario(scenario)
+    idx = {a: i for i, a in enumerate(av_ids)}
+    in_nbrs = [tuple(j for j in range(n) if j != i and params.hears[i, j]) for i in range(n)]
+    deadline_ms = scenario.dt * 1000.0
+
+    est: dict[int, np.ndarray] = {i: np.zeros(dim) for i in range(n)}
+    state = FaultState()
+    schedule: dict[int, list] = {}
+    for f in scenario.faults:
+        schedule.setdefault(f.at, []).append(f)
+
+    mse_out = np.full((steps + 1, n), np.nan)
+    err_out = np.full((steps + 1, n, N), np.nan)
+    est_out = np.full((steps + 1, n, dim), np.nan)
+    truth_out = np.zeros((steps + 1, dim))
+    truth_out[0] = world.x
+    for i in range(n):
+        est_out[0, i] = est[i]
+        mse_out[0, i] = mse(est[i], world.x)
+        err_out[0, i] = hdv_errors(est[i], world.x, N)
+    events: list[tuple[int, str]] = []
+
+    for k in range(1, steps + 1):
+        for f in schedule.get(k, []):
+            state = state.apply(f, base)
+            events.append((k, f.describe()))
+            if f.kind == "kill":
+                est.pop(idx[f.av], None)
+            elif f.kind == "restart":
+                est.pop(idx[f.av], None)  # a restarted AV starts from its neighbours' estimates
+        _, truth, readings = world.step()
+        new: dict[int, np.ndarray] = {}
+        for i in range(n):
+            me = av_ids[i]
+            if me in state.dead or me in state.paused:
+                continue
+            inbox: dict[int, np.ndarray] = {}
+            meas: dict[int, Measurement] = {}
+            if i in est:
+                inbox[i] = est[i]
+                if me in readings:
+                    meas[i] = readings[me]
+            for j in in_nbrs[i]:
+                if j not in est or not state.delivered((av_ids[j], me), k, seed, deadline_ms):
+                    continue
+                inbox[j] = est[j]
+                if av_ids[j] in readings:
+                    meas[j] = readings[av_ids[j]]
+            if not inbox:
+                continue  # a restarted AV that heard nobody yet waits
+            if i not in est and me in readings:
+                meas[i] = readings[me]
+            new[i] = observer_step(params, i, inbox, meas).posterior
+        est.update(new)
+        truth_out[k] = truth
+        for i, e in est.items():
+            est_out[k, i] = e
+            mse_out[k, i] = mse(e, truth)
+            err_out[k, i] = hdv_errors(e, truth, N)
+        if progress is not None:
+            progress(k, steps)
+    return SimulationResult(scenario, design, steps, seed, mse_out, err_out, est_out, truth_out, tuple(events))

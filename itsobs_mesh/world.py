@@ -1,0 +1,86 @@
+"""The simulated world: HDV ground truth (eq. 2) and every sensing AV's noisy readings (eq. 3).
+
+All randomness of a run lives here and is drawn from two streams spawned from the run seed (one for
+the HDV inputs, one for the sensor noise), always in the same order whatever faults happen, so the
+in-process simulator and the runtime's world process produce identical data for the same seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from itsobs_mesh.observer import Measurement
+from itsobs_mesh.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """AV j's sensors as one stacked measurement: y = C x + μ, μ ~ N(0, R) with R diagonal."""
+
+    av: str
+    C: np.ndarray  # p × Nm
+    sigma: np.ndarray  # p
+
+    @property
+    def R(self) -> np.ndarray:
+        return np.diag(self.sigma**2)
+
+
+def sensor_models(scenario: Scenario) -> dict[str, SensorModel]:
+    """Each sensing AV's stacked sensor rows over the full state x ∈ R^{Nm}."""
+    m = scenario.motion_model().m
+    Nm = m * len(scenario.hdvs)
+    offset = {h: k * m for k, h in enumerate(scenario.hdv_ids)}
+    out = {}
+    for av in scenario.avs:
+        rows, sig = [], []
+        for s in av.sensors:
+            for idx in s.indices:
+                r = np.zeros(Nm)
+                r[offset[s.hdv] + idx] = 1.0
+                rows.append(r)
+                sig.append(s.sigma)
+        if rows:
+            out[av.id] = SensorModel(av.id, np.array(rows), np.array(sig))
+    return out
+
+
+def initial_truth(scenario: Scenario) -> np.ndarray:
+    m = scenario.motion_model().m
+    parts = [np.asarray(h.initial, dtype=float) if h.initial is not None else np.zeros(m) for h in scenario.hdvs]
+    return np.concatenate(parts)
+
+
+class World:
+    """Steps the HDVs and reads the sensors; ``step()`` returns (k, x_k, {av id: Measurement})."""
+
+    def __init__(self, scenario: Scenario, seed: int | None = None):
+        self.scenario = scenario
+        self.seed = scenario.seed if seed is None else seed
+        inputs, noise = np.random.SeedSequence(self.seed).spawn(2)
+        self._input_rng = np.random.default_rng(inputs)
+        self._noise_rng = np.random.default_rng(noise)
+        model = scenario.motion_model()
+        N = len(scenario.hdvs)
+        self.model = model
+        self.A = np.kron(np.eye(N), model.A)
+        self.B = np.kron(np.eye(N), model.B)
+        self.n_inputs = self.B.shape[1]
+        self.sensors = sensor_models(scenario)
+        self.k = 0
+        self.x = initial_truth(scenario)
+
+    def step(self) -> tuple[int, np.ndarray, dict[str, Measurement]]:
+        u = self.scenario.model.input.sample(self._input_rng, self.n_inputs)
+        self.x = self.A @ self.x + self.B @ u
+        self.k += 1
+        readings = {}
+        for av_id in self.scenario.av_ids:  # fixed order: the noise stream never depends on faults
+            s = self.sensors.get(av_id)
+            if s is None:
+                continue
+            y = s.C @ self.x + s.sigma * self._noise_rng.standard_normal(len(s.sigma))
+            readings[av_id] = Measurement(y, s.C, s.R)
+        return self.k, self.x.copy(), readings
