@@ -188,6 +188,13 @@ class RouterProcess:
         self._err.seek(0)
         return self._err.read()[-2000:]
 
+    def rest_of_stdout(self, timeout: float = 5.0) -> str:
+        """Everything printed after the banner, once the process has exited."""
+        out = []
+        while (line := self.lines.get(timeout=timeout)) is not None:
+            out.append(line)
+        return "".join(out)
+
     def stop(self, timeout: float = 10.0) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)

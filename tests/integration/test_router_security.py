@@ -1,0 +1,266 @@
+"""Bare-Zenoh tests of the Python router and of the secured deployment it enforces.
+
+Every router is a real ``python -m itsobs_mesh.runtime.router`` process on a unique loopback
+port; the clients are Zenoh sessions in this process, closed after each test.  The secured
+fixture builds the whole kit with ``security.init_deployment`` (fresh CA and router certificate
+from the openssl CLI, fresh random passwords, generated router/client JSON5 files) in a
+temporary directory — nothing secret is committed.
+
+How "denied" is observed: a publisher sends the forbidden message first and then an allowed
+marker on the same session; Zenoh keeps one session's messages in order through the router,
+so once the marker has arrived a forbidden message that had passed would already be there.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import socket
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from zenoh_probe import RouterProcess  # noqa: E402
+
+from itsobs_mesh.runtime import router as router_mod  # noqa: E402
+from itsobs_mesh.runtime import security  # noqa: E402
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[2]
+AVS = ("a", "b")
+WAIT_S = 5.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def session(conf: dict | Path):
+    cfg = zenoh.Config.from_file(str(conf)) if isinstance(conf, Path) else security.to_config(conf)
+    s = zenoh.open(cfg)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+class Inbox:
+    """Collects (key, payload) of a subscriber; ``wait`` blocks until a key/payload shows up."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[str, bytes]] = []
+        self._cv = threading.Condition()
+
+    def __call__(self, sample) -> None:
+        with self._cv:
+            self.items.append((str(sample.key_expr), sample.payload.to_bytes()))
+            self._cv.notify_all()
+
+    def wait(self, key: str, payload: bytes, timeout: float = WAIT_S) -> None:
+        with self._cv:
+            if not self._cv.wait_for(lambda: (key, payload) in self.items, timeout):
+                raise AssertionError(f"{key} {payload!r} not received; got {self.items}")
+
+    def keys(self) -> set[str]:
+        with self._cv:
+            return {k for k, _ in self.items}
+
+
+@contextmanager
+def subscribed(s, key_expr: str):
+    inbox = Inbox()
+    sub = s.declare_subscriber(key_expr, inbox)
+    try:
+        time.sleep(0.2)      # let the declaration reach the router before anyone publishes
+        yield inbox
+    finally:
+        sub.undeclare()
+
+
+def test_router_main_joins_clients_and_stops_on_sigint():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    with RouterProcess(["--listen", ep]) as r:
+        assert ep in r.banner
+        with session(security.client_via_routers([ep])) as c1, session(security.client_via_routers([ep])) as c2:
+            assert [str(z) for z in c1.info.routers_zid()] == [r.banner.split()[2]]
+            with subscribed(c2, "itsobs/t/**") as inbox:
+                c1.put("itsobs/t/av/a/msg", b"hello")
+                inbox.wait("itsobs/t/av/a/msg", b"hello")
+        r.proc.send_signal(signal.SIGINT)
+        assert r.proc.wait(10) == 0
+        assert "stopped" in r.rest_of_stdout()
+
+
+def test_loopback_peers_through_router_config_file(tmp_path):
+    """deploy/zenoh/router.json5 runs as is (with --listen overriding its port); peers made by
+    security.loopback_peers that only know the router still reach each other."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    with RouterProcess(["--config", str(REPO / "deploy/zenoh/router.json5"), "--listen", ep]):
+        with session(security.loopback_peers(0, [ep])) as p1, session(security.loopback_peers(0, [ep])) as p2:
+            with subscribed(p2, "itsobs/t/**") as inbox:
+                p1.put("itsobs/t/av/a/msg", b"via-router")
+                inbox.wait("itsobs/t/av/a/msg", b"via-router")
+
+
+def test_router_refuses_a_client_config(tmp_path):
+    bad = tmp_path / "client.json5"
+    bad.write_text('{ mode: "client" }')
+    with pytest.raises(router_mod.RouterConfigError, match=r"client.json5.*mode"):
+        router_mod.router_config(config_file=bad)
+    with pytest.raises(router_mod.RouterConfigError, match="--listen"):
+        router_mod.router_config(listen=["127.0.0.1:7447"])
+    assert router_mod.main(["--config", str(tmp_path / "missing.json5")]) == 2
+
+
+# ----------------------------------------------------------------------------- secured
+
+
+@pytest.fixture(scope="module")
+def secured(tmp_path_factory):
+    port = free_port()
+    dep = security.init_deployment(tmp_path_factory.mktemp("secured"), AVS, ["127.0.0.1"], port=port,
+                                   listen_host="127.0.0.1")
+    with RouterProcess(["--config", str(dep.router_config)]) as r:
+        yield dep, f"tls/127.0.0.1:{port}", r
+
+
+def _client(dep, user: str) -> Path:
+    return dep.client_configs[user]
+
+
+def _refused(conf: dict) -> None:
+    conf["connect"]["timeout_ms"] = 500          # a refused client retries until this timeout
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(security.to_config(conf)).close()
+
+
+def test_generated_kit_is_loadable_and_keys_are_private(secured):
+    dep, ep, _ = secured
+    for path in (dep.router_config, *dep.client_configs.values()):
+        zenoh.Config.from_file(str(path))                         # parses
+    router = json.loads(dep.router_config.read_text().split("\n", 2)[2])
+    assert router["listen"]["endpoints"] == [ep] and router["transport"]["link"]["protocols"] == ["tls"]
+    for secret in (dep.pki.router_key, dep.pki.ca_key, dep.dictionary, *dep.client_configs.values()):
+        assert secret.stat().st_mode & 0o077 == 0, secret
+
+
+def test_authenticated_agent_joins(secured):
+    dep, _, r = secured
+    with session(_client(dep, "av-a")) as s:
+        assert [str(z) for z in s.info.routers_zid()] == [r.banner.split()[2]]
+
+
+def test_no_wrong_or_unknown_credentials_cannot_join(secured):
+    dep, ep, _ = secured
+    good = dep.credentials["av-a"]
+    no_auth = security.secured_client([ep], good, dep.pki.ca_cert)
+    del no_auth["transport"]["auth"]
+    _refused(no_auth)
+    _refused(security.secured_client([ep], security.Credential("av-a", "not-" + good.password), dep.pki.ca_cert))
+    _refused(security.secured_client([ep], security.Credential("av-z", good.password), dep.pki.ca_cert))
+
+
+def test_tls_is_required_and_verified(secured, tmp_path):
+    dep, ep, _ = secured
+    cred = dep.credentials["av-a"]
+    plain = security.client_via_routers([ep.replace("tls/", "tcp/")])
+    plain["transport"]["auth"] = {"usrpwd": {"user": cred.user, "password": cred.password}}
+    _refused(plain)                                              # plain TCP to the TLS port
+    other_ca = security.generate_test_pki(tmp_path / "other")   # a CA that did not sign the router
+    _refused(security.secured_client([ep], cred, other_ca.ca_cert))
+
+
+def test_agent_may_publish_only_its_own_av_keys(secured):
+    dep, _, _ = secured
+    with session(_client(dep, "reader")) as rd, session(_client(dep, "av-a")) as a:
+        with subscribed(rd, "itsobs/r1/**") as inbox:
+            a.put("itsobs/r1/av/b/msg", b"spoofed")
+            a.put("itsobs/r1/world/truth", b"spoofed")
+            a.put("itsobs/r1/av/a/msg", b"marker")
+            inbox.wait("itsobs/r1/av/a/msg", b"marker")
+            assert inbox.keys() == {"itsobs/r1/av/a/msg"}
+
+
+def test_world_publishes_only_world_keys(secured):
+    dep, _, _ = secured
+    with session(_client(dep, "reader")) as rd, session(_client(dep, "world")) as w:
+        with subscribed(rd, "itsobs/r1/**") as inbox:
+            w.put("itsobs/r1/av/a/msg", b"spoofed")
+            w.put("itsobs/r1/world/truth", b"marker")
+            inbox.wait("itsobs/r1/world/truth", b"marker")
+            assert inbox.keys() == {"itsobs/r1/world/truth"}
+
+
+def test_ctl_needs_the_ctl_credential(secured):
+    dep, _, _ = secured
+    with session(_client(dep, "reader")) as rd, session(_client(dep, "av-a")) as a, \
+            session(_client(dep, "world")) as w, session(_client(dep, "ctl")) as c:
+        with subscribed(rd, "itsobs/r1/**") as inbox:
+            a.put("itsobs/r1/ctl/fault", b"refused")
+            a.put("itsobs/r1/av/a/msg", b"marker")
+            w.put("itsobs/r1/ctl/fault", b"refused")
+            w.put("itsobs/r1/world/truth", b"marker")
+            c.put("itsobs/r1/ctl/fault", b"inject")
+            for key in ("itsobs/r1/av/a/msg", "itsobs/r1/world/truth"):
+                inbox.wait(key, b"marker")
+            inbox.wait("itsobs/r1/ctl/fault", b"inject")
+            assert [p for k, p in inbox.items if k.startswith("itsobs/r1/ctl/")] == [b"inject"]
+
+
+def test_av_is_not_sent_truth_or_other_sensors(secured):
+    dep, _, _ = secured
+    with session(_client(dep, "av-a")) as a, session(_client(dep, "world")) as w:
+        with subscribed(a, "itsobs/r1/world/**") as inbox:
+            w.put("itsobs/r1/world/truth", b"x")
+            w.put("itsobs/r1/world/sensor/b", b"y")
+            w.put("itsobs/r1/world/sensor/a", b"z")
+            inbox.wait("itsobs/r1/world/sensor/a", b"z")
+            assert inbox.keys() == {"itsobs/r1/world/sensor/a"}
+
+
+def test_liveliness_and_status_cannot_be_spoofed(secured):
+    dep, _, _ = secured
+    with session(_client(dep, "reader")) as rd, session(_client(dep, "av-a")) as a:
+        own = a.liveliness().declare_token("itsobs/r1/alive/av/a")
+        fake = a.liveliness().declare_token("itsobs/r1/alive/av/b")
+        q_own = a.declare_queryable("itsobs/r1/av/a/status", lambda q: q.reply("itsobs/r1/av/a/status", b"a"))
+        q_fake = a.declare_queryable("itsobs/r1/av/b/status", lambda q: q.reply("itsobs/r1/av/b/status", b"b"))
+        try:
+            deadline = time.monotonic() + WAIT_S
+            alive: set[str] = set()
+            while "itsobs/r1/alive/av/a" not in alive and time.monotonic() < deadline:
+                alive = {str(r.ok.key_expr) for r in rd.liveliness().get("itsobs/r1/alive/**", timeout=1.0) if r.ok}
+            assert alive == {"itsobs/r1/alive/av/a"}
+            replies = [(str(r.ok.key_expr), r.ok.payload.to_bytes())
+                       for r in rd.get("itsobs/r1/av/*/status", timeout=2.0) if r.ok]
+            assert replies == [("itsobs/r1/av/a/status", b"a")]
+        finally:
+            for d in (own, fake, q_own, q_fake):
+                d.undeclare()
+
+
+@pytest.mark.parametrize("backend", ["openssl", "cryptography"])
+def test_pki_backends_make_certificates_zenoh_accepts(backend, tmp_path):
+    if backend == "openssl" and shutil.which("openssl") is None:
+        pytest.skip("openssl CLI not on PATH")
+    pki = security.generate_test_pki(tmp_path, ("127.0.0.1",), backend=backend)
+    creds = security.make_credentials(AVS)
+    dictionary = security.write_dictionary(tmp_path / "credentials.txt", creds.values())
+    port = free_port()
+    conf = security.secured_router([f"tls/127.0.0.1:{port}"], dictionary, pki, AVS)
+    with session(conf) as router_session, \
+            session(security.secured_client([f"tls/127.0.0.1:{port}"], creds["av-b"], pki.ca_cert)) as c:
+        assert c.info.routers_zid() == [router_session.info.zid()]
