@@ -509,14 +509,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = p.add_subparsers(dest="cmd", required=True)
     init = sub.add_parser("init", help="write a secured one-router deployment into DIR")
     init.add_argument("directory")
-    init.add_argument("--av", nargs="+", required=True, metavar="ID", help="the AV ids of the scenario")
+    ids = init.add_mutually_exclusive_group(required=True)
+    ids.add_argument("--av", nargs="+", metavar="ID", help="the AV ids of the scenario")
+    ids.add_argument("--scenario", metavar="TOML", help="take the AV ids from this scenario file")
     init.add_argument("--router-host", action="append", required=True, metavar="HOST",
                       help="address agents use to reach the router (repeatable; first is used)")
     init.add_argument("--port", type=int, default=7447)
     init.add_argument("--run", default="*", help="run id the ACL is for (default: any run)")
     args = p.parse_args(argv)
     try:
-        dep = init_deployment(args.directory, args.av, args.router_host, args.port, args.run)
+        if args.scenario:
+            from itsobs_mesh.scenario import ScenarioError, load_scenario
+
+            try:
+                av_ids = list(load_scenario(args.scenario).av_ids)
+            except (OSError, ScenarioError) as exc:
+                raise SecurityConfigError(f"--scenario {args.scenario}: {exc}") from exc
+        else:
+            av_ids = args.av
+        dep = init_deployment(args.directory, av_ids, args.router_host, args.port, args.run)
     except (SecurityConfigError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
