@@ -1,0 +1,266 @@
+"""Command-line front end: ``itsobs-mesh COMMAND …`` (argparse).
+
+Each command has an ``_add_<command>`` function that declares its arguments and a ``_cmd_<command>``
+function that runs it and returns the exit code.  Runtime commands import ``itsobs_mesh.runtime``
+lazily, so the analysis commands never load Zenoh or Rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from itsobs_mesh.scenario import Scenario, ScenarioError, load_scenario
+
+
+class CliError(Exception):
+    """A user-facing error: printed as ``error: …`` with exit code 2, never a traceback."""
+
+
+# ---------------------------------------------------------------------- helpers
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        f = float(x)
+        return f if math.isfinite(f) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, complex):
+        return [x.real, x.imag] if x.imag else x.real
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    return x
+
+
+def print_json(obj: Any) -> None:
+    print(json.dumps(_jsonable(obj), indent=2, allow_nan=False))
+
+
+def _scenario(path: str, steps: int | None = None, seed: int | None = None) -> Scenario:
+    s = load_scenario(path)
+    if steps is not None:
+        if steps < 1:
+            raise CliError(f"--steps must be ≥ 1, got {steps}")
+        s = s.with_steps(steps)
+    if seed is not None:
+        s = s.with_seed(seed)
+    return s
+
+
+class Progress:
+    """A one-line progress indicator on a terminal's stderr; silent when stderr is not a TTY."""
+
+    def __init__(self, label: str, enabled: bool | None = None):
+        self.label = label
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self._last = -1
+
+    def __call__(self, k: int, total: int, extra: str = "") -> None:
+        if not self.enabled:
+            return
+        pct = int(100 * k / max(total, 1))
+        if pct != self._last or k == total:
+            self._last = pct
+            sys.stderr.write(f"\r{self.label}: step {k}/{total} ({pct:3d}%) {extra}\x1b[K")
+            if k == total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _fmt(x: float | None, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    return f"{x:.{digits}g}"
+
+
+# ---------------------------------------------------------------------- analyze
+
+
+def analysis_report(scenario: Scenario) -> dict:
+    from itsobs_mesh.network import Network
+    from itsobs_mesh.observability import analyse_network, single_failures
+
+    net = Network.from_scenario(scenario)
+    rep = analyse_network(scenario, net)
+    cases = single_failures(scenario, net)
+    out: dict[str, Any] = {
+        "scenario": scenario.name,
+        "avs": list(scenario.av_ids),
+        "hdvs": list(scenario.hdv_ids),
+        "directed": scenario.network.directed,
+        "strongly_connected": rep.strongly_connected,
+        "components": [list(c) for c in rep.components],
+        "observable": rep.trackable,
+        "theorem1": rep.theorem1,
+        "lemma1": rep.lemma1,
+        "pair_observable": rep.pair_observable,
+        "pair_detectable": rep.pair_detectable,
+        "pair_modes": {p.hdv: [{"eigenvalue": m[0], "avs": list(m[1])} for m in p.modes] for p in rep.pair},
+        "unobservable": [{"av": a, "hdv": h} for a, h in rep.unobservable],
+        "diagnostics": list(rep.diagnostics),
+        "sensing": {h: list(v) for h, v in scenario.sensing().items()},
+        "single_failures": [
+            {"fault": c.describe(), "kind": c.kind, "target": list(c.target),
+             "strongly_connected": c.strongly_connected, "observable": c.survives,
+             "lost": {h: list(v) for h, v in c.lost.items()}}
+            for c in cases
+        ],
+        "critical_links": [list(c.target) for c in cases if c.kind == "link" and not c.survives],
+        "critical_avs": [c.target[0] for c in cases if c.kind == "av" and not c.survives],
+    }
+    out.update(_redundancy_figures(scenario, net))
+    return out
+
+
+def _redundancy_figures(scenario: Scenario, net) -> dict:
+    """κ figures and single points of failure from redundancy.py (graph connectivity, not observability)."""
+    try:
+        from itsobs_mesh import redundancy
+    except ImportError:
+        return {}
+    g = net.graph()
+    if not scenario.network.directed:
+        g = g.to_undirected()
+    out: dict[str, Any] = {}
+    for key, fn in (("link_connectivity", "link_connectivity"), ("node_connectivity", "node_connectivity")):
+        f = getattr(redundancy, fn, None)
+        if f is not None:
+            out[key] = int(f(g))
+    return out
+
+
+def _print_analysis(r: dict) -> None:
+    yes = lambda b: "yes" if b else "NO"  # noqa: E731
+    print(f"Scenario {r['scenario']}: {len(r['avs'])} AVs, {len(r['hdvs'])} HDVs, "
+          f"{'directed' if r['directed'] else 'undirected'} network")
+    print(f"  strongly connected:            {yes(r['strongly_connected'])}")
+    if len(r["components"]) > 1:
+        print("  components:                    " + "; ".join("{" + ", ".join(c) + "}" for c in r["components"]))
+    print(f"  every AV observes every HDV:   {yes(r['observable'])}")
+    print(f"  Theorem 1 (SC + Lemma 1):      {yes(r['theorem1'])}")
+    print(f"  (W⊗A, D_C) observable:         {yes(r['pair_observable'])}   detectable: {yes(r['pair_detectable'])}")
+    for k in ("link_connectivity", "node_connectivity"):
+        if k in r:
+            print(f"  {k.replace('_', ' ')+':':31s}{r[k]}")
+    print("  sensing:                       " + "; ".join(f"{h} by {', '.join(v) or 'nobody'}" for h, v in r["sensing"].items()))
+    for d in r["diagnostics"]:
+        print(f"  ! {d}")
+    print("Single failures:")
+    for c in r["single_failures"]:
+        lost = "; ".join(f"{', '.join(v)} lose {h}" for h, v in c["lost"].items())
+        print(f"  {c['fault']:18s} SC {yes(c['strongly_connected']):3s}  observability "
+              f"{'survives' if c['observable'] else 'LOST: ' + lost}")
+    crit = [f"{u}-{v}" for u, v in r["critical_links"]]
+    print(f"Critical links: {', '.join(crit) or 'none'}")
+    print(f"Critical AVs:   {', '.join(r['critical_avs']) or 'none'}")
+
+
+def _add_analyze(sub) -> None:
+    p = sub.add_parser("analyze", help="observability, connectivity and single points of failure of a scenario")
+    p.add_argument("scenario")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_analyze)
+
+
+def _cmd_analyze(args) -> int:
+    r = analysis_report(_scenario(args.scenario))
+    if args.json:
+        print_json(r)
+    else:
+        _print_analysis(r)
+    return 0
+
+
+# ---------------------------------------------------------------------- simulate
+
+
+def _load_design_arg(scenario: Scenario, path: str | None):
+    if path is None:
+        return None
+    from itsobs_mesh import design as design_mod
+
+    loader = getattr(design_mod, "load_design", None)
+    if loader is None:
+        raise CliError("--design: this build cannot load design files")
+    return loader(path, scenario)
+
+
+def _add_simulate(sub) -> None:
+    p = sub.add_parser("simulate", help="in-process reference run of the world and all AVs")
+    p.add_argument("scenario")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--design", help="a design file written by `itsobs-mesh design -o`")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_simulate)
+
+
+def _cmd_simulate(args) -> int:
+    from itsobs_mesh.simulate import simulate
+
+    scenario = _scenario(args.scenario, args.steps, args.seed)
+    design = _load_design_arg(scenario, args.design)
+    result = simulate(scenario, design, progress=Progress(f"simulate {scenario.name}"))
+    summary = result.summary()
+    if args.json:
+        print_json(summary)
+        return 0
+    print(f"Simulated {scenario.name}: {summary['steps']} steps, seed {summary['seed']}, "
+          f"design {summary['design']} (spectral radius {summary['spectral_radius']:.6f})")
+    print(f"  {'AV':8s} {'MSE steady':>12s} {'MSE final':>12s}")
+    for av, v in summary["per_av"].items():
+        print(f"  {av:8s} {_fmt(v['mse_steady']):>12s} {_fmt(v['mse_final']):>12s}")
+    for ph in summary["phases"]:
+        ev = ", ".join(ph["events"]) or "start"
+        bad = [a for a, v in ph["per_av"].items() if v["bounded"] is False]
+        print(f"  phase {ph['start_step']}–{ph['end_step']} ({ev}): "
+              + ("all bounded" if not bad else "UNBOUNDED at " + ", ".join(bad)))
+    print(f"  diverged: {', '.join(summary['diverged']) or 'none'}")
+    return 0
+
+
+# ---------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="itsobs-mesh",
+        description="Resilient distributed state estimation in mixed traffic (observability, redundancy, Zenoh runtime).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # one line per command (keep this list in the order of `itsobs-mesh --help`)
+    _add_analyze(sub)
+    _add_simulate(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ScenarioError, CliError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
