@@ -193,7 +193,8 @@ def _prefix(run_id: str) -> str:
 
 
 def access_control(av_ids: Sequence[str], run_id: str = "*",
-                   router_users: Sequence[str] = ()) -> dict[str, Any]:
+                   router_users: Sequence[str] = (),
+                   upstream_cert_names: Sequence[str] = ()) -> dict[str, Any]:
     """The router's ``access_control`` section (default deny).
 
     Ingress (what a process may send into the router):
@@ -205,7 +206,10 @@ def access_control(av_ids: Sequence[str], run_id: str = "*",
     Egress (what the router forwards to a process): declarations to everyone; data to
     non-AVs without restriction; an AV gets AV messages, ``ctl/`` and only *its own*
     ``world/sensor/<id>`` — never the truth.
-    ``router_users`` (router-to-router links) are trusted both ways under ``itsobs/<run>/``.
+    Router-to-router links are trusted both ways under ``itsobs/<run>/``: ``router_users`` are
+    the user names of routers that connect *to* this one (user/password authentication is
+    one-way: only the connecting side logs in), ``upstream_cert_names`` the certificate common
+    names of the routers this one connects to (verified by TLS against the CA).
     ``run_id="*"`` makes one router config serve every run.
     """
     p = _prefix(run_id)
@@ -261,10 +265,18 @@ def access_control(av_ids: Sequence[str], run_id: str = "*",
         policies.append({"id": f"p-av-{av_id}",
                          "rules": [f"write-av-{av_id}", f"egress-sensor-{av_id}"],
                          "subjects": [f"s-av-{av_id}"]})
-    if router_users:
+    if router_users or upstream_cert_names:
         rules.append(rule("router-in", ALL_MESSAGES, "ingress", [f"{p}/**"]))
-        subjects.append({"id": "s-routers", "usernames": list(router_users)})
-        policies.append({"id": "p-routers", "rules": ["router-in", "egress-all"], "subjects": ["s-routers"]})
+        ids_ = []
+        if router_users:
+            subjects.append({"id": "s-routers-in", "usernames": list(router_users)})
+            ids_.append("s-routers-in")
+        if upstream_cert_names:
+            for n in upstream_cert_names:
+                _san([n])
+            subjects.append({"id": "s-routers-out", "cert_common_names": list(upstream_cert_names)})
+            ids_.append("s-routers-out")
+        policies.append({"id": "p-routers", "rules": ["router-in", "egress-all"], "subjects": ids_})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
 
@@ -284,11 +296,14 @@ class PkiFiles:
 def secured_router(listen: Sequence[str], dictionary_file: str | Path, pki: PkiFiles,
                    av_ids: Sequence[str], run_id: str = "*", connect: Sequence[str] = (),
                    router_credential: Credential | None = None,
-                   router_users: Sequence[str] = (), lease_ms: int = LEASE_MS) -> dict[str, Any]:
+                   router_users: Sequence[str] = (), upstream_cert_names: Sequence[str] = (),
+                   lease_ms: int = LEASE_MS) -> dict[str, Any]:
     """A router that accepts only TLS links from authenticated users and enforces the ACL.
 
-    ``listen`` must be ``tls/`` endpoints.  ``connect`` (other routers, also ``tls/``) uses
-    ``router_credential``; list the other routers' user names in ``router_users``.
+    ``listen`` must be ``tls/`` endpoints.  Multi-site: ``connect`` lists other routers (also
+    ``tls/``); this router logs in to them with ``router_credential`` and recognises them by
+    their certificate names ``upstream_cert_names``; routers connecting to this one log in with
+    the user names ``router_users`` (which must be in the dictionary file).
     """
     listen = _endpoints(listen, "listen", ("tls",))
     if not listen:
@@ -296,6 +311,9 @@ def secured_router(listen: Sequence[str], dictionary_file: str | Path, pki: PkiF
     connect = _endpoints(connect, "connect", ("tls",))
     if connect and router_credential is None:
         raise SecurityConfigError("router_credential: needed to connect to other secured routers")
+    if connect and not upstream_cert_names:
+        raise SecurityConfigError("upstream_cert_names: name the certificates of the routers in "
+                                  "'connect', or the ACL denies everything they forward")
     usrpwd: dict[str, Any] = {"dictionary_file": str(dictionary_file)}
     if router_credential is not None:
         usrpwd.update(user=router_credential.user, password=router_credential.password)
@@ -310,7 +328,7 @@ def secured_router(listen: Sequence[str], dictionary_file: str | Path, pki: PkiF
         "listen": {"endpoints": listen},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": transport,
-        "access_control": access_control(av_ids, run_id, router_users),
+        "access_control": access_control(av_ids, run_id, router_users, upstream_cert_names),
     }
     if connect:
         d["connect"] = {"endpoints": connect, **reconnect_settings(), "exit_on_failure": False,
@@ -363,24 +381,39 @@ def _san(hosts: Sequence[str]) -> list[tuple[str, str]]:
 
 
 def generate_test_pki(directory: str | Path, hosts: Sequence[str] = ("127.0.0.1", "localhost"),
-                      days: int = 2, backend: str = "auto") -> PkiFiles:
+                      days: int = 2, backend: str = "auto", ca: PkiFiles | None = None,
+                      name: str = "router") -> PkiFiles:
     """Create a throw-away CA and a router certificate valid for ``hosts`` (IPs or DNS names).
 
-    ``backend``: ``"openssl"`` (the CLI, preferred when on PATH), ``"cryptography"``, or ``"auto"``.
-    Keys are P-256 in PKCS#8 PEM, files are mode 0600.  Nothing here is meant to be committed.
+    The certificate's common name is ``hosts[0]``: that is the name another router's ACL uses
+    to recognise this router (``upstream_cert_names``).  With ``ca`` (an earlier result), no new
+    CA is made and the new router certificate (``<name>.pem``/``<name>.key``) is signed by it, so
+    several routers share one CA.  ``backend``: ``"openssl"`` (the CLI, preferred when on PATH),
+    ``"cryptography"``, or ``"auto"``.  Keys are P-256 in PKCS#8 PEM, mode 0600.  Nothing here
+    is meant to be committed.
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
+    check_id(name, "certificate file name")
     san = _san(hosts)
     if not san:
         raise SecurityConfigError("hosts: the router certificate needs at least one host")
-    files = PkiFiles(directory / "ca.pem", directory / "ca.key", directory / "router.pem", directory / "router.key")
+    if ca is None:
+        ca_cert, ca_key = directory / "ca.pem", directory / "ca.key"
+    else:
+        ca_cert, ca_key = ca.ca_cert, ca.ca_key
+        for f in (ca_cert, ca_key):
+            if not Path(f).is_file():
+                raise SecurityConfigError(f"ca: {f}: no such file")
+    files = PkiFiles(ca_cert, ca_key, directory / f"{name}.pem", directory / f"{name}.key")
     if backend == "auto":
         backend = "openssl" if shutil.which("openssl") else "cryptography"
     if backend == "openssl":
-        _pki_openssl(files, san, days)
+        if ca is None:
+            _ca_openssl(files, days)
+        _leaf_openssl(files, san, days)
     elif backend == "cryptography":
-        _pki_cryptography(files, san, days)
+        _pki_cryptography(files, san, days, new_ca=ca is None)
     else:
         raise SecurityConfigError(f"backend {backend!r}: expected auto, openssl or cryptography")
     for f in (files.ca_key, files.router_key):
@@ -394,16 +427,20 @@ def _run_openssl(args: list[str]) -> None:
         raise RuntimeError(f"openssl {args[0]} failed: {proc.stderr.strip()}")
 
 
-def _pki_openssl(files: PkiFiles, san: list[tuple[str, str]], days: int) -> None:
-    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
-    _run_openssl(["req", "-x509", *ec, "-keyout", str(files.ca_key), "-out", str(files.ca_cert),
+_EC = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+
+
+def _ca_openssl(files: PkiFiles, days: int) -> None:
+    _run_openssl(["req", "-x509", *_EC, "-keyout", str(files.ca_key), "-out", str(files.ca_cert),
                   "-days", str(days), "-subj", "/CN=itsobs-mesh test CA",
                   "-addext", "basicConstraints=critical,CA:TRUE",
                   "-addext", "keyUsage=critical,keyCertSign,cRLSign"])
-    d = files.router_cert.parent
-    csr, ext = d / "router.csr", d / "router.ext"
+
+
+def _leaf_openssl(files: PkiFiles, san: list[tuple[str, str]], days: int) -> None:
+    csr, ext = files.router_cert.with_suffix(".csr"), files.router_cert.with_suffix(".ext")
     try:
-        _run_openssl(["req", *ec, "-keyout", str(files.router_key), "-out", str(csr),
+        _run_openssl(["req", *_EC, "-keyout", str(files.router_key), "-out", str(csr),
                       "-subj", f"/CN={san[0][1]}"])
         ext.write_text("subjectAltName=" + ",".join(f"{k}:{v}" for k, v in san) + "\n"
                        "basicConstraints=critical,CA:FALSE\n"
@@ -417,7 +454,7 @@ def _pki_openssl(files: PkiFiles, san: list[tuple[str, str]], days: int) -> None
         ext.unlink(missing_ok=True)
 
 
-def _pki_cryptography(files: PkiFiles, san: list[tuple[str, str]], days: int) -> None:
+def _pki_cryptography(files: PkiFiles, san: list[tuple[str, str]], days: int, new_ca: bool) -> None:
     import datetime
     import ipaddress
 
@@ -431,27 +468,33 @@ def _pki_cryptography(files: PkiFiles, san: list[tuple[str, str]], days: int) ->
                                            serialization.NoEncryption()))
 
     now = datetime.datetime.now(datetime.timezone.utc)
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "itsobs-mesh test CA")])
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
-          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-          .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
-          .sign(ca_key, hashes.SHA256()))
+    start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days)
+    if new_ca:
+        ca_key = ec.generate_private_key(ec.SECP256R1())
+        ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "itsobs-mesh test CA")])
+        ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
+              .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+              .not_valid_before(start).not_valid_after(end)
+              .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+              .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False),
+                             critical=True)
+              .sign(ca_key, hashes.SHA256()))
+        write_key(files.ca_key, ca_key)
+        files.ca_cert.write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    else:
+        ca_key = serialization.load_pem_private_key(Path(files.ca_key).read_bytes(), password=None)
+        ca = x509.load_pem_x509_certificate(Path(files.ca_cert).read_bytes())
     key = ec.generate_private_key(ec.SECP256R1())
     alt = [x509.IPAddress(ipaddress.ip_address(v)) if k == "IP" else x509.DNSName(v) for k, v in san]
     cert = (x509.CertificateBuilder()
             .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, san[0][1])]))
-            .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
+            .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(start).not_valid_after(end)
             .add_extension(x509.SubjectAlternativeName(alt), critical=False)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
             .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
                            critical=False)
             .sign(ca_key, hashes.SHA256()))
-    write_key(files.ca_key, ca_key)
-    files.ca_cert.write_bytes(ca.public_bytes(serialization.Encoding.PEM))
     write_key(files.router_key, key)
     files.router_cert.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
 

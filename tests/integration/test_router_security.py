@@ -264,3 +264,36 @@ def test_pki_backends_make_certificates_zenoh_accepts(backend, tmp_path):
     with session(conf) as router_session, \
             session(security.secured_client([f"tls/127.0.0.1:{port}"], creds["av-b"], pki.ca_cert)) as c:
         assert c.info.routers_zid() == [router_session.info.zid()]
+
+
+def test_two_secured_routers_linked(tmp_path):
+    """Two sites: av-a joins router 1, the reader joins router 2, the routers link over TLS with
+    their own credentials. Allowed data crosses both routers; a spoof is still stopped at router 1."""
+    pki = security.generate_test_pki(tmp_path, ("router-1.test", "127.0.0.1"), name="router-1")
+    pki2 = security.generate_test_pki(tmp_path, ("router-2.test", "127.0.0.1"), ca=pki, name="router-2")
+    assert pki2.ca_cert == pki.ca_cert
+    creds = security.make_credentials(AVS)
+    r1c, r2c = security.Credential("router-1", "r1-" + creds["ctl"].password), \
+        security.Credential("router-2", "r2-" + creds["ctl"].password)
+    dictionary = security.write_dictionary(tmp_path / "credentials.txt", [*creds.values(), r1c, r2c])
+    p1, p2 = free_port(), free_port()
+    conf1 = security.secured_router([f"tls/127.0.0.1:{p1}"], dictionary, pki, AVS, router_users=["router-2"])
+    conf2 = security.secured_router([f"tls/127.0.0.1:{p2}"], dictionary, pki2, AVS,
+                                    connect=[f"tls/127.0.0.1:{p1}"], router_credential=r2c,
+                                    upstream_cert_names=["router-1.test"])
+    f1 = security.write_json5(tmp_path / "r1.json5", conf1)
+    f2 = security.write_json5(tmp_path / "r2.json5", conf2)
+    with RouterProcess(["--config", str(f1)]) as r1, RouterProcess(["--config", str(f2)]):
+        a_conf = security.secured_client([f"tls/127.0.0.1:{p1}"], creds["av-a"], pki.ca_cert)
+        rd_conf = security.secured_client([f"tls/127.0.0.1:{p2}"], creds["reader"], pki.ca_cert)
+        with session(a_conf) as a, session(rd_conf) as rd:
+            assert [str(z) for z in a.info.routers_zid()] == [r1.banner.split()[2]]
+            assert str(r1.banner.split()[2]) not in [str(z) for z in rd.info.routers_zid()]
+            deadline = time.monotonic() + WAIT_S
+            with subscribed(rd, "itsobs/r1/**") as inbox:
+                while time.monotonic() < deadline and not inbox.items:   # until the routers are linked
+                    a.put("itsobs/r1/av/b/msg", b"spoofed")
+                    a.put("itsobs/r1/av/a/msg", b"marker")
+                    time.sleep(0.1)
+                inbox.wait("itsobs/r1/av/a/msg", b"marker")
+                assert inbox.keys() == {"itsobs/r1/av/a/msg"}
