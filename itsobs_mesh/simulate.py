@@ -12,6 +12,7 @@ from typing import Callable
 
 import numpy as np
 
+from itsobs_mesh.alarms import Alarm, AlarmTracker
 from itsobs_mesh.design import Design, simple_design
 from itsobs_mesh.faults import FaultState
 from itsobs_mesh.metrics import hdv_errors, is_diverged, mse, phases, steady_state
@@ -32,6 +33,7 @@ class SimulationResult:
     estimates: np.ndarray = field(repr=False)  # (steps+1, n, Nm)
     truth: np.ndarray = field(repr=False)  # (steps+1, Nm)
     events: tuple[tuple[int, str], ...] = ()
+    alarms: tuple[Alarm, ...] = ()
 
     def diverged(self) -> list[str]:
         return [av for a, av in enumerate(self.scenario.av_ids) if is_diverged(self.mse[1:, a])]
@@ -62,6 +64,7 @@ class SimulationResult:
             "diverged": self.diverged(),
             "phases": self.phases(),
             "events": [{"step": k, "event": e} for k, e in self.events],
+            "alarms": [a.to_json() for a in self.alarms],
         }
 
 
@@ -100,6 +103,7 @@ def simulate(
         mse_out[0, i] = mse(est[i], world.x)
         err_out[0, i] = hdv_errors(est[i], world.x, N)
     events: list[tuple[int, str]] = []
+    tracker = AlarmTracker(scenario)
 
     for k in range(1, steps + 1):
         for f in schedule.get(k, []):
@@ -109,6 +113,10 @@ def simulate(
                 est.pop(idx[f.av], None)
             elif f.kind == "restart":
                 est.pop(idx[f.av], None)  # a restarted AV starts from its neighbours' estimates
+        if any(f.kind not in ("loss", "delay") for f in schedule.get(k, [])):
+            raised, cleared = tracker.update(k, state.network(base))
+            events.extend((k, f"alarm: {a.describe()}") for a in raised)
+            events.extend((k, f"alarm cleared: {a.describe()}") for a in cleared)
         _, truth, readings = world.step()
         new: dict[int, np.ndarray] = {}
         for i in range(n):
@@ -140,4 +148,5 @@ def simulate(
             err_out[k, i] = hdv_errors(e, truth, N)
         if progress is not None:
             progress(k, steps)
-    return SimulationResult(scenario, design, steps, seed, mse_out, err_out, est_out, truth_out, tuple(events))
+    return SimulationResult(scenario, design, steps, seed, mse_out, err_out, est_out, truth_out, tuple(events),
+                            tuple(tracker.alarms))
