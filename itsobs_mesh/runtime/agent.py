@@ -1,0 +1,483 @@
+"""One AV as its own OS process: its Zenoh session, its inbox, and the observer step of ``observer.py``.
+
+``python -m itsobs_mesh.runtime.agent --scenario FILE --id c [--run RUN] [--connect tcp/HOST:PORT]``
+
+What an agent does (DESIGN.md §1, §5):
+
+1. Opens its own session, subscribes to ``world/sensor/<me>``, to each in-neighbour's
+   ``av/<j>/msg`` (and to nothing else), to ``ctl/**``; declares its ``av/<me>/status``
+   queryable; then declares its liveliness token ``alive/av/<me>`` (declarations travel in
+   order, so whoever sees the token also sees the subscriptions).  It reports ``ready`` in its
+   status once it has seen the world's and all its neighbours' tokens.
+2. Step k starts when the world's reading of step k arrives (every AV gets one; it is the step
+   tick and carries y_{me,k} when the AV senses).  The agent publishes its one message of step k,
+   (x̂_{me,k-1|k-1}, y_{me,k}, C, R), then waits for its in-neighbours' messages of step k:
+   *lockstep* (the reading's deadline is 0): until every in-neighbour whose liveliness token is
+   present has been heard — a neighbour that is gone is skipped, and a live one that stays silent
+   longer than ``--stall-timeout`` is given up on (counted as a miss, logged);
+   *realtime*: until all are heard, the deadline passes, or the next tick arrives; each live
+   in-neighbour not heard by then is a deadline miss, and its late message is dropped.
+3. Runs ``observer_step`` on what it heard (weights renormalised inside it), and after the run's
+   last step publishes its final posterior on ``av/<me>/final``.
+
+Anything that does not decode or validate (codec errors, wrong sender for its key, a step too old
+or too far ahead) is dropped, counted in ``decode_errors`` and logged once per message with the
+key — the agent keeps running.  The agent exits on ``ctl/stop``, SIGINT/SIGTERM, when the world's
+token goes away after the run started, or when the launcher's token (``--launcher``) goes away.
+
+Faults (issue 6) plug in at the receiving side: :meth:`Agent.set_faults` replaces the
+``FaultState`` that decides, with ``FaultState.delivered``, which heard messages are used — the
+same rule ``simulate`` applies — and ``ctl/`` commands other than ``stop`` go to ``on_control``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import pickle
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from itsobs_mesh.faults import FaultState
+from itsobs_mesh.observer import Measurement, ObserverParams, observer_step
+from itsobs_mesh.scenario import Scenario, load_scenario
+from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime.keys import Keys, check_id
+from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
+
+log = logging.getLogger("itsobs_mesh.agent")
+
+LOCKSTEP_AHEAD = 2  # a neighbour may be at most this many steps ahead of our last completed step
+REALTIME_AHEAD = 50  # in realtime a slow agent may lag the others by this many steps
+STALE_KEEP = 4  # realtime: how many finished steps' late messages are recognised as "late"
+
+
+def default_design(scenario: Scenario):
+    """The design ``simulate`` uses when none is given (name resolved at run time: design.py evolves)."""
+    from itsobs_mesh import design as d
+
+    for name in ("default_design", "simple_design", "design_scenario"):
+        fn = getattr(d, name, None)
+        if callable(fn):
+            return fn(scenario)
+    raise RuntimeError("itsobs_mesh.design provides no default design function")
+
+
+def load_params(scenario: Scenario, params_file: str | Path | None = None,
+                design_file: str | Path | None = None) -> ObserverParams:
+    """Observer parameters: a launcher-written pickle (private temp file), a ``--design`` file, or the default."""
+    if params_file is not None:
+        with open(params_file, "rb") as f:
+            params = pickle.load(f)  # written by our own launcher into a 0700 temp dir
+        if not isinstance(params, ObserverParams) or params.av_ids != scenario.av_ids:
+            raise ValueError(f"{params_file}: not observer parameters of scenario {scenario.name!r}")
+        return params
+    if design_file is not None:
+        from itsobs_mesh import design as d
+
+        loader = getattr(d, "load_design", None)
+        if loader is None:
+            raise ValueError(f"--design {design_file}: this build cannot load design files yet")
+        return loader(design_file, scenario).params(scenario)
+    return default_design(scenario).params(scenario)
+
+
+@dataclass
+class Counters:
+    decode_errors: int = 0
+    deadline_misses: int = 0
+    late: int = 0  # realtime: messages that arrived after their step was finished
+    skipped_gone: int = 0  # neighbour messages not waited for because the neighbour's token was gone
+    stalls: int = 0  # lockstep: live neighbours given up on after --stall-timeout
+    received: int = 0  # valid neighbour messages accepted (deliveries to this AV)
+    published: int = 0
+    not_delivered: int = 0  # heard but dropped by the fault state (link down, loss, delay)
+
+
+@dataclass
+class _Inbox:
+    """Shared between Zenoh's callback threads and the agent's step loop (guarded by ``cond``)."""
+
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    sensors: dict[int, codec.SensorReading] = field(default_factory=dict)
+    msgs: dict[int, dict[str, codec.AvMessage]] = field(default_factory=dict)
+
+
+class Agent:
+    def __init__(self, scenario: Scenario, me: str, keys: Keys, params: ObserverParams,
+                 stall_timeout: float = 10.0, launcher: str | None = None):
+        self.scenario = scenario
+        self.me = check_id(me)
+        if me not in scenario.av_ids:
+            raise ValueError(f"--id {me!r}: not an AV of scenario {scenario.name!r} "
+                             f"(AVs: {', '.join(scenario.av_ids)})")
+        self.keys = keys
+        self.params = params
+        self.i = scenario.av_ids.index(me)
+        self.ids = scenario.av_ids
+        self.in_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[self.i, j])
+        self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
+        self.dim = params.dim
+        self.stall_timeout = stall_timeout
+        self.launcher = launcher
+        self.deadline_ms_nominal = scenario.dt * 1000.0
+        self.fault_seed = scenario.seed
+        self.faults = FaultState()
+        self.counters = Counters()
+        self.inbox = _Inbox()
+        self.stop = threading.Event()
+        self.k = 0  # last completed step
+        self.est = np.zeros(self.dim)  # x̂_{me,k|k}
+        self.mode = "waiting"
+        self.steps_total: int | None = None
+        self.heard_last: tuple[str, ...] = ()
+        self.missed_last: tuple[str, ...] = ()
+        self.started = False
+        self.done = False
+        self.exit_reason = ""
+        self.live: Liveliness | None = None
+        self._lock = threading.Lock()  # counters and status fields read by the queryable
+
+    # ----------------------------------------------------------------- hooks for faults (issue 6)
+    def set_faults(self, state: FaultState, seed: int | None = None) -> None:
+        with self.inbox.cond:
+            self.faults = state
+            if seed is not None:
+                self.fault_seed = seed
+            self.inbox.cond.notify_all()
+
+    def on_control(self, command: codec.Control) -> None:
+        """Commands other than ``stop``; the fault injector of issue 6 extends this."""
+        log.info("agent %s: ignoring control command %r", self.me, command.command)
+
+    # ----------------------------------------------------------------- callbacks (Zenoh threads)
+    def _bad(self, key: str, reason: str) -> None:
+        with self._lock:
+            self.counters.decode_errors += 1
+        log.warning("agent %s: dropped message on %s: %s", self.me, key, reason)
+
+    def _on_msg(self, sample) -> None:
+        key = str(sample.key_expr)
+        sender = self.keys.av_of(key, "msg")
+        if sender is None or sender not in self.in_nbrs:
+            self._bad(key, "not the key of an in-neighbour")
+            return
+        try:
+            m = codec.decode_av_message(sample.payload.to_bytes(), sender=sender, dim=self.dim)
+        except codec.CodecError as exc:
+            self._bad(key, str(exc))
+            return
+        with self.inbox.cond:
+            ahead = LOCKSTEP_AHEAD if self.mode != "realtime" else REALTIME_AHEAD
+            if m.step <= self.k:
+                if self.mode == "realtime" and m.step > self.k - STALE_KEEP:
+                    with self._lock:
+                        self.counters.late += 1
+                    return
+                reason = f"stale step {m.step} (this AV finished step {self.k})"
+            elif m.step > self.k + ahead:
+                reason = f"future step {m.step} (this AV finished step {self.k}, accepts up to {self.k + ahead})"
+            elif sender in self.inbox.msgs.get(m.step, {}):
+                reason = f"duplicate message for step {m.step}"
+            else:
+                self.inbox.msgs.setdefault(m.step, {})[sender] = m
+                with self._lock:
+                    self.counters.received += 1
+                self.inbox.cond.notify_all()
+                return
+        self._bad(key, reason)
+
+    def _on_sensor(self, sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            r = codec.decode_sensor(sample.payload.to_bytes(), av=self.me, dim=self.dim)
+        except codec.CodecError as exc:
+            self._bad(key, str(exc))
+            return
+        with self.inbox.cond:
+            if r.step <= self.k or r.step in self.inbox.sensors:
+                reason = f"stale or duplicate sensor step {r.step} (finished {self.k})"
+            else:
+                self.inbox.sensors[r.step] = r
+                self.inbox.cond.notify_all()
+                return
+        self._bad(key, reason)
+
+    def _on_ctl(self, sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            c = codec.decode_control(sample.payload.to_bytes())
+        except codec.CodecError as exc:
+            self._bad(key, str(exc))
+            return
+        if c.command == "stop":
+            self.exit_reason = "stopped by ctl/stop"
+            self.stop.set()
+            with self.inbox.cond:
+                self.inbox.cond.notify_all()
+        elif c.command != "start":
+            self.on_control(c)
+
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        if not alive:
+            if role == "world" and self.started:
+                self.exit_reason = "the world's liveliness token went away"
+                self.stop.set()
+            elif role == "launcher" and ident == self.launcher:
+                self.exit_reason = "the launcher's liveliness token went away"
+                self.stop.set()
+        with self.inbox.cond:
+            self.inbox.cond.notify_all()
+
+    def _on_status(self, query) -> None:
+        try:
+            query.reply(self.keys.status(self.me), json.dumps(self.status()).encode())
+        except Exception as exc:  # a vanished querier must not take the agent down
+            log.debug("agent %s: status reply failed: %s", self.me, exc)
+
+    def ready(self) -> bool:
+        lv = self.live
+        if lv is None:
+            return False
+        present = lv.present("av")
+        return lv.is_alive("world", "world") and all(j in present for j in set(self.in_nbrs) | set(self.out_nbrs))
+
+    def status(self) -> dict:
+        with self._lock:
+            c = dict(self.counters.__dict__)
+        return {
+            "av": self.me, "run": self.keys.run, "pid": os.getpid(), "step": self.k,
+            "steps": self.steps_total, "mode": self.mode, "ready": self.ready(), "done": self.done,
+            "in_neighbours": list(self.in_nbrs), "heard_last": list(self.heard_last),
+            "missed_last": list(self.missed_last), "certificate": self.params.certificate, **c,
+        }
+
+    # ----------------------------------------------------------------- the step loop
+    def run(self, session) -> int:
+        keys = self.keys
+        subs = [session.declare_subscriber(keys.sensor(self.me), self._on_sensor),
+                session.declare_subscriber(keys.all_ctl, self._on_ctl)]
+        subs += [session.declare_subscriber(keys.msg(j), self._on_msg) for j in self.in_nbrs]
+        pub = session.declare_publisher(keys.msg(self.me))
+        queryable = session.declare_queryable(keys.status(self.me), self._on_status)
+        self.live = Liveliness(session, keys, self._on_alive)
+        token = session.liveliness().declare_token(keys.alive("av", self.me))
+        try:
+            return self._loop(session, pub)
+        finally:
+            token.undeclare()
+            self.live.close()
+            queryable.undeclare()
+            pub.undeclare()
+            for s in subs:
+                s.undeclare()
+
+    def _wait_sensor(self, step: int) -> codec.SensorReading | None:
+        cond = self.inbox.cond
+        with cond:
+            while not self.stop.is_set():
+                r = self.inbox.sensors.pop(step, None)
+                if r is not None:
+                    return r
+                later = [s for s in self.inbox.sensors if s > step]
+                if later and self.mode == "realtime":
+                    # we fell behind the world's clock: skip to the oldest tick we still have
+                    return None
+                cond.wait(0.2)
+        return None
+
+    def _loop(self, session, pub) -> int:
+        cond = self.inbox.cond
+        while not self.stop.is_set():
+            step = self.k + 1
+            reading = self._wait_sensor(step)
+            if reading is None:
+                if self.stop.is_set():
+                    break
+                with cond:  # realtime catch-up: jump to the oldest pending tick, keep our estimate
+                    nxt = min(s for s in self.inbox.sensors if s > step)
+                    skipped = nxt - step
+                    self.k = nxt - 1
+                    for s in [s for s in self.inbox.msgs if s <= self.k]:
+                        del self.inbox.msgs[s]
+                with self._lock:
+                    self.counters.deadline_misses += skipped * len(self.in_nbrs)
+                log.warning("agent %s: behind the world's clock, skipped %d step(s) to %d", self.me, skipped, nxt)
+                continue
+            t_recv = time.monotonic()
+            self.started = True
+            self.steps_total = reading.steps
+            realtime = reading.deadline_ms > 0
+            self.mode = "realtime" if realtime else "lockstep"
+            msg = codec.AvMessage(step, self.me, self.est, reading.measurement, time.time())
+            pub.put(codec.encode_av_message(msg))
+            with self._lock:
+                self.counters.published += 1
+
+            deadline = t_recv + (reading.deadline_ms / 1000.0 if realtime else self.stall_timeout)
+            with cond:
+                while not self.stop.is_set():
+                    got = self.inbox.msgs.get(step, {})
+                    waiting = [j for j in self.in_nbrs if j not in got and self.live.is_alive("av", j)]
+                    if not waiting:
+                        break
+                    if realtime and any(s > step for s in self.inbox.sensors):
+                        break  # the next tick is here: this step's deadline has passed
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    cond.wait(min(left, 0.2))
+                if self.stop.is_set():
+                    break
+                got = self.inbox.msgs.pop(step, {})
+                faults, seed = self.faults, self.fault_seed
+            estimates: dict[int, np.ndarray] = {self.i: self.est}
+            meas: dict[int, Measurement] = {}
+            if reading.measurement is not None:
+                meas[self.i] = reading.measurement
+            heard, missed = [], []
+            n_gone = n_undelivered = 0
+            for j in self.in_nbrs:
+                m = got.get(j)
+                if m is None:
+                    if self.live.is_alive("av", j):
+                        missed.append(j)
+                    else:
+                        n_gone += 1
+                    continue
+                if not faults.delivered((j, self.me), step, seed, self.deadline_ms_nominal):
+                    n_undelivered += 1
+                    continue
+                jj = self.ids.index(j)
+                estimates[jj] = m.estimate
+                if m.measurement is not None:
+                    meas[jj] = m.measurement
+                heard.append(j)
+            self.est = observer_step(self.params, self.i, estimates, meas).posterior
+            with cond:
+                self.k = step
+                for s in [s for s in self.inbox.msgs if s <= step]:
+                    del self.inbox.msgs[s]
+            with self._lock:
+                self.heard_last, self.missed_last = tuple(heard), tuple(missed)
+                self.counters.skipped_gone += n_gone
+                self.counters.not_delivered += n_undelivered
+                if realtime:
+                    self.counters.deadline_misses += len(missed)
+                elif missed:
+                    self.counters.stalls += len(missed)
+                    self.counters.deadline_misses += len(missed)
+            if missed and not realtime:
+                log.warning("agent %s: step %d: gave up on %s after %.1f s without a message",
+                            self.me, step, ", ".join(missed), self.stall_timeout)
+            if step == reading.steps:
+                final = codec.AvMessage(step + 1, self.me, self.est, None, time.time())
+                session.put(self.keys.final(self.me), codec.encode_av_message(final))
+                self.done = True
+        return 0
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="itsobs-mesh agent", description="Run one AV of a scenario as its own Zenoh process.")
+    add_agent_arguments(p)
+    return p
+
+
+def add_agent_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", required=True, help="scenario TOML file")
+    p.add_argument("--id", required=True, dest="av_id", help="this AV's id in the scenario")
+    p.add_argument("--run", "--run-id", dest="run", default=None,
+                   help="run id whose keys to join (default: the scenario's name)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, repeatable (e.g. tcp/HOST:PORT of the launcher or a router)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, repeatable (default: none)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config replacing the loopback defaults")
+    p.add_argument("--design", metavar="FILE", help="observer design file (default: the default design)")
+    p.add_argument("--params", metavar="FILE", help=argparse.SUPPRESS)  # launcher's private hand-over
+    p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)  # exit when this launcher's token goes
+    p.add_argument("--stall-timeout", type=float, default=10.0,
+                   help="lockstep: seconds to wait for a live but silent neighbour before going on without it")
+    p.add_argument("--join-timeout", type=float, default=120.0,
+                   help="seconds to wait for the world's first reading before giving up")
+
+
+def setup_logging() -> None:
+    logging.basicConfig(level=os.environ.get("ITSOBS_LOG", "WARNING").upper(),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+
+
+def install_signal_handlers(stop: threading.Event, on_stop=None) -> None:
+    def handler(signum, _frame):
+        stop.set()
+        if on_stop is not None:
+            on_stop()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_agent(args)
+
+
+def run_agent(args: argparse.Namespace) -> int:
+    import zenoh
+
+    setup_logging()
+    zenoh.init_log_from_env_or("warn")
+    prog = f"agent {args.av_id}"
+    try:
+        scenario = load_scenario(args.scenario)
+        keys = Keys(args.run or scenario.name)
+        params = load_params(scenario, args.params, args.design)
+        agent = Agent(scenario, args.av_id, keys, params, args.stall_timeout, args.launcher)
+        conf = make_config(args.listen, args.connect, args.zenoh_config)
+    except (ValueError, OSError) as exc:
+        print(f"itsobs-mesh {prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+    def notify():
+        with agent.inbox.cond:
+            agent.inbox.cond.notify_all()
+
+    install_signal_handlers(agent.stop, notify)
+
+    def join_watchdog():
+        if not agent.stop.wait(args.join_timeout) and not agent.started:
+            agent.exit_reason = f"no reading from the world within --join-timeout {args.join_timeout:g} s"
+            agent.stop.set()
+            notify()
+
+    threading.Thread(target=join_watchdog, daemon=True).start()
+    try:
+        session = open_session(conf)
+    except SessionConfigError as exc:
+        print(f"itsobs-mesh {prog}: error: {exc}", file=sys.stderr)
+        return 1
+    try:
+        rc = agent.run(session)
+    finally:
+        session.close()
+    if agent.exit_reason and not agent.done:
+        print(f"itsobs-mesh {prog}: {agent.exit_reason} (finished step {agent.k})", file=sys.stderr)
+        if "join-timeout" in agent.exit_reason:
+            return 3
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,270 @@
+"""Wire format of every runtime message: msgpack maps with a schema version and typed payloads.
+
+Each message is a msgpack map ``{"v": SCHEMA_VERSION, "t": <type tag>, ...}``; numpy arrays travel
+as ``{"d": "<f8", "s": [shape...], "b": <raw little-endian bytes>}``.  Decoding is strict: anything
+that is not exactly a valid message of the expected type (not msgpack, unknown version or tag,
+missing or extra field, wrong dtype or shape, NaN/Inf, a sender that does not match the key it came
+on) raises :class:`CodecError` with a one-line reason.  Receivers count and drop such messages —
+they never crash on them (see ``agent.py``).
+
+Message types (all frozen dataclasses):
+
+* :class:`AvMessage` — AV j's one message of step k: x̂_{j,k-1|k-1} and, if it senses, (y_{j,k}, C_j, R_j).
+* :class:`SensorReading` — the world's step-k tick to AV j, with its measurement when it senses.
+* :class:`Truth` — the world's x_k (for the recorder; AVs never subscribe to it).
+* :class:`Progress` — the world's progress report (step, live AVs, worst MSE so far).
+* :class:`Control` — a run-control or fault command on ``ctl/`` (a command name and plain arguments).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import msgpack
+import numpy as np
+
+from itsobs_mesh.observer import Measurement
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD = 8 * 1024 * 1024  # bytes; a bigger payload is rejected before unpacking
+_DTYPES = {"<f8": np.dtype("<f8")}
+
+
+class CodecError(ValueError):
+    """A payload that is not a valid message of the expected type; ``str()`` is the reason."""
+
+
+# --------------------------------------------------------------------------- message types
+
+
+@dataclass(frozen=True)
+class AvMessage:
+    step: int
+    sender: str
+    estimate: np.ndarray = field(repr=False)  # x̂_{sender, step-1 | step-1}, shape (dim,)
+    measurement: Measurement | None = field(default=None, repr=False)  # y_{sender, step} with C, R
+    sent_at: float = 0.0  # sender's wall clock (time.time()), for latency statistics only
+
+
+@dataclass(frozen=True)
+class SensorReading:
+    step: int
+    av: str
+    steps: int  # total steps of the run (the AV publishes its final estimate after this one)
+    measurement: Measurement | None = field(default=None, repr=False)  # None: the AV has no sensors
+    tick_at: float = 0.0  # world's wall clock when the step started
+    deadline_ms: float = 0.0  # realtime mode: how long the AV waits for neighbours; 0 = lockstep
+
+
+@dataclass(frozen=True)
+class Truth:
+    step: int
+    x: np.ndarray = field(repr=False)
+
+
+@dataclass(frozen=True)
+class Progress:
+    step: int  # last step every live AV has published (lockstep) / last tick (realtime)
+    steps: int  # total steps of the run
+    live: tuple[str, ...]  # AVs whose liveliness token is present
+    worst_mse: float  # worst MSE over AVs at the last step with estimates (NaN before any)
+    done: bool = False
+
+
+@dataclass(frozen=True)
+class Control:
+    command: str
+    args: Mapping[str, Any] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- arrays
+
+
+def _pack_array(a: np.ndarray) -> dict:
+    a = np.ascontiguousarray(a, dtype="<f8")
+    return {"d": "<f8", "s": list(a.shape), "b": a.tobytes()}
+
+
+def _unpack_array(obj: Any, what: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Decode one array and check its shape (None = any length on that axis) and finiteness."""
+    if not isinstance(obj, dict) or set(obj) != {"d", "s", "b"}:
+        raise CodecError(f"{what}: not an array record")
+    dt = _DTYPES.get(obj["d"]) if isinstance(obj["d"], str) else None
+    if dt is None:
+        raise CodecError(f"{what}: dtype {obj['d']!r} not supported (expected '<f8')")
+    s = obj["s"]
+    if not isinstance(s, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in s):
+        raise CodecError(f"{what}: bad shape {s!r}")
+    if len(s) != len(shape) or any(e is not None and e != d for e, d in zip(shape, s)):
+        raise CodecError(f"{what}: shape {tuple(s)} != expected {tuple('*' if e is None else e for e in shape)}")
+    b = obj["b"]
+    if not isinstance(b, bytes) or len(b) != math.prod(s) * dt.itemsize:
+        raise CodecError(f"{what}: {len(b) if isinstance(b, bytes) else type(b).__name__} bytes do not fit shape {tuple(s)}")
+    a = np.frombuffer(b, dtype=dt).reshape(s)
+    if not np.all(np.isfinite(a)):
+        raise CodecError(f"{what}: contains NaN or Inf")
+    return a
+
+
+def _pack_measurement(m: Measurement | None) -> dict | None:
+    if m is None:
+        return None
+    return {"y": _pack_array(m.y), "C": _pack_array(m.C), "R": _pack_array(m.R)}
+
+
+def _unpack_measurement(obj: Any, dim: int | None) -> Measurement | None:
+    if obj is None:
+        return None
+    if not isinstance(obj, dict) or set(obj) != {"y", "C", "R"}:
+        raise CodecError("measurement: expected fields y, C, R")
+    y = _unpack_array(obj["y"], "measurement.y", (None,))
+    p = y.shape[0]
+    if p == 0:
+        raise CodecError("measurement.y: empty")
+    C = _unpack_array(obj["C"], "measurement.C", (p, dim))
+    R = _unpack_array(obj["R"], "measurement.R", (p, p))
+    return Measurement(y, C, R)
+
+
+# --------------------------------------------------------------------------- envelopes
+
+
+def _pack(tag: str, body: dict) -> bytes:
+    body = {"v": SCHEMA_VERSION, "t": tag, **body}
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _unpack(payload: bytes, tag: str, fields: set[str]) -> dict:
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise CodecError(f"payload is {type(payload).__name__}, not bytes")
+    if len(payload) > MAX_PAYLOAD:
+        raise CodecError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+    except Exception as exc:  # msgpack raises several unrelated exception types
+        raise CodecError(f"not msgpack: {type(exc).__name__}: {exc}") from None
+    if not isinstance(obj, dict):
+        raise CodecError(f"not a msgpack map but {type(obj).__name__}")
+    v = obj.get("v")
+    if v != SCHEMA_VERSION:
+        raise CodecError(f"unknown schema version {v!r} (this build speaks {SCHEMA_VERSION})")
+    if obj.get("t") != tag:
+        raise CodecError(f"message type {obj.get('t')!r}, expected {tag!r}")
+    got = set(obj) - {"v", "t"}
+    if got != fields:
+        missing, extra = sorted(fields - got), sorted(got - fields)
+        raise CodecError(f"{tag}: " + "; ".join(x for x in (
+            f"missing {', '.join(missing)}" if missing else "", f"unexpected {', '.join(extra)}" if extra else "") if x))
+    return obj
+
+
+def _int(obj: dict, name: str, minimum: int = 0) -> int:
+    x = obj[name]
+    if isinstance(x, bool) or not isinstance(x, int) or x < minimum:
+        raise CodecError(f"{name}: expected an integer >= {minimum}, got {x!r}")
+    return x
+
+
+def _float(obj: dict, name: str) -> float:
+    x = obj[name]
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+        raise CodecError(f"{name}: expected a finite number, got {x!r}")
+    return float(x)
+
+
+def _str(obj: dict, name: str) -> str:
+    x = obj[name]
+    if not isinstance(x, str) or not x:
+        raise CodecError(f"{name}: expected a non-empty string, got {x!r}")
+    return x
+
+
+# AvMessage ------------------------------------------------------------------
+
+
+def encode_av_message(m: AvMessage) -> bytes:
+    return _pack("av", {"k": m.step, "s": m.sender, "x": _pack_array(m.estimate),
+                        "m": _pack_measurement(m.measurement), "at": float(m.sent_at)})
+
+
+def decode_av_message(payload: bytes, *, sender: str | None = None, dim: int | None = None) -> AvMessage:
+    """Decode and validate; ``sender`` is the AV the key says it is from, ``dim`` the state size Nm."""
+    o = _unpack(payload, "av", {"k", "s", "x", "m", "at"})
+    step = _int(o, "k", 0)
+    who = _str(o, "s")
+    if sender is not None and who != sender:
+        raise CodecError(f"sender {who!r} does not match its key (AV {sender!r})")
+    x = _unpack_array(o["x"], "estimate", (dim,))
+    meas = _unpack_measurement(o["m"], x.shape[0])
+    return AvMessage(step, who, x, meas, _float(o, "at"))
+
+
+# SensorReading ----------------------------------------------------------------
+
+
+def encode_sensor(r: SensorReading) -> bytes:
+    return _pack("sensor", {"k": r.step, "av": r.av, "n": r.steps, "m": _pack_measurement(r.measurement),
+                            "at": float(r.tick_at), "dl": float(r.deadline_ms)})
+
+
+def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = None) -> SensorReading:
+    o = _unpack(payload, "sensor", {"k", "av", "n", "m", "at", "dl"})
+    who = _str(o, "av")
+    if av is not None and who != av:
+        raise CodecError(f"sensor reading for AV {who!r} arrived on the key of AV {av!r}")
+    dl = _float(o, "dl")
+    if dl < 0:
+        raise CodecError(f"deadline_ms: negative ({dl})")
+    step, steps = _int(o, "k", 1), _int(o, "n", 1)
+    if step > steps:
+        raise CodecError(f"step {step} is past the run's {steps} steps")
+    return SensorReading(step, who, steps, _unpack_measurement(o["m"], dim), _float(o, "at"), dl)
+
+
+# Truth --------------------------------------------------------------------------
+
+
+def encode_truth(t: Truth) -> bytes:
+    return _pack("truth", {"k": t.step, "x": _pack_array(t.x)})
+
+
+def decode_truth(payload: bytes, *, dim: int | None = None) -> Truth:
+    o = _unpack(payload, "truth", {"k", "x"})
+    return Truth(_int(o, "k", 0), _unpack_array(o["x"], "truth", (dim,)))
+
+
+# Progress -----------------------------------------------------------------------
+
+
+def encode_progress(p: Progress) -> bytes:
+    return _pack("progress", {"k": p.step, "n": p.steps, "live": list(p.live),
+                              "mse": float(p.worst_mse), "done": bool(p.done)})
+
+
+def decode_progress(payload: bytes) -> Progress:
+    o = _unpack(payload, "progress", {"k", "n", "live", "mse", "done"})
+    live = o["live"]
+    if not isinstance(live, list) or not all(isinstance(a, str) for a in live):
+        raise CodecError("live: expected a list of AV ids")
+    mse = o["mse"]
+    if isinstance(mse, bool) or not isinstance(mse, (int, float)):
+        raise CodecError(f"mse: expected a number, got {mse!r}")
+    if not isinstance(o["done"], bool):
+        raise CodecError("done: expected a boolean")
+    return Progress(_int(o, "k", 0), _int(o, "n", 0), tuple(live), float(mse), o["done"])
+
+
+# Control ------------------------------------------------------------------------
+
+
+def encode_control(c: Control) -> bytes:
+    return _pack("ctl", {"cmd": c.command, "args": dict(c.args)})
+
+
+def decode_control(payload: bytes) -> Control:
+    o = _unpack(payload, "ctl", {"cmd", "args"})
+    if not isinstance(o["args"], dict):
+        raise CodecError("args: expected a map")
+    return Control(_str(o, "cmd"), o["args"])

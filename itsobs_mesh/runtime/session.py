@@ -1,0 +1,173 @@
+"""Opening a runtime process's Zenoh session, and watching the run's liveliness tokens.
+
+Owns: the default loopback configuration of runtime processes (peer mode, an explicit listen
+endpoint on 127.0.0.1, explicit connect endpoints, multicast scouting off, a 1 s link lease so a
+paused peer is noticed in about a second — DESIGN.md §6), how ``--zenoh-config FILE`` and
+``--connect``/``--listen`` override it, and :class:`Liveliness`, a thread-safe view of which
+tokens of a run are present.
+
+Topology chosen by the launcher (see ``launcher.py``): a router-less full mesh on loopback. Each
+process listens on its own port and connects to the processes started before it, so every
+delivery is one direct hop and no routing process competes with the agents for the CPU.  A
+config file (e.g. issue 8's client-via-router or secured configs) replaces these defaults as a
+whole; ``--connect``/``--listen`` given on the command line then replace its endpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from itsobs_mesh.runtime.keys import Keys
+
+LEASE_MS = 1000
+KEEP_ALIVE = 4
+
+
+class SessionConfigError(ValueError):
+    """A Zenoh configuration (file or endpoint flag) that cannot be used; the message names it."""
+
+
+def _check_endpoint(e: str, what: str) -> str:
+    if not isinstance(e, str) or "/" not in e or not e.split("/", 1)[1]:
+        raise SessionConfigError(f"{what}: endpoint {e!r} is not of the form <proto>/<address>, e.g. tcp/127.0.0.1:7447")
+    return e
+
+
+def default_config(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer") -> dict[str, Any]:
+    """The loopback default as a dict (listen on nothing = only outgoing links)."""
+    return {
+        "mode": mode,
+        "listen": {"endpoints": [_check_endpoint(e, "--listen") for e in listen]},
+        "connect": {
+            "endpoints": [_check_endpoint(e, "--connect") for e in connect],
+            # open() returns at once; unreachable endpoints are retried in the background, fast
+            "timeout_ms": 0,
+            "exit_on_failure": False,
+            "retry": {"period_init_ms": 20, "period_max_ms": 500, "period_increase_factor": 1.5},
+        },
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tx": {"lease": LEASE_MS, "keep_alive": KEEP_ALIVE}}},
+    }
+
+
+def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (),
+                config_file: str | Path | None = None) -> zenoh.Config:
+    """The Zenoh config of a runtime process.
+
+    Without ``config_file`` it is :func:`default_config`.  With it, the file (JSON5) is used as is,
+    multicast scouting is turned off unless the file sets it, and non-empty ``listen``/``connect``
+    replace the file's endpoints.
+    """
+    if config_file is None:
+        return zenoh.Config.from_json5(json.dumps(default_config(listen, connect)))
+    path = Path(config_file)
+    if not path.is_file():
+        raise SessionConfigError(f"--zenoh-config: {path}: no such file")
+    try:
+        conf = zenoh.Config.from_file(str(path))
+    except Exception as exc:  # ZError carries the parser's message
+        raise SessionConfigError(f"--zenoh-config: {path}: not a valid Zenoh config: {exc}") from None
+
+    def put(key: str, value: Any) -> None:
+        try:
+            conf.insert_json5(key, json.dumps(value))
+        except Exception as exc:
+            raise SessionConfigError(f"--zenoh-config: {path}: cannot set {key!r} to {value!r}: {exc}") from None
+
+    if json.loads(conf.get_json("scouting/multicast/enabled")) is None:
+        put("scouting/multicast/enabled", False)
+    if listen:
+        put("listen/endpoints", [_check_endpoint(e, "--listen") for e in listen])
+    if connect:
+        put("connect/endpoints", [_check_endpoint(e, "--connect") for e in connect])
+    return conf
+
+
+def free_ports(count: int, host: str = "127.0.0.1") -> list[int]:
+    """``count`` distinct TCP ports that were free a moment ago (bound together, then released)."""
+    socks = []
+    try:
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind((host, 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+class Liveliness:
+    """The set of (role, id) tokens of one run that are present now, fed by a liveliness subscriber.
+
+    ``on_change(role, ident, alive)`` is called (from Zenoh's thread) after each change.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys,
+                 on_change: Callable[[str, str, bool], None] | None = None):
+        self._keys = keys
+        self._present: set[tuple[str, str]] = set()
+        self._ever: set[tuple[str, str]] = set()
+        self._cond = threading.Condition()
+        self._on_change = on_change
+        self._sub = session.liveliness().declare_subscriber(keys.all_alive(), self._handle, history=True)
+
+    def _handle(self, sample: zenoh.Sample) -> None:
+        parsed = self._keys.alive_of(str(sample.key_expr))
+        if parsed is None:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._cond:
+            if alive:
+                self._present.add(parsed)
+                self._ever.add(parsed)
+            else:
+                self._present.discard(parsed)
+            self._cond.notify_all()
+        if self._on_change is not None:
+            self._on_change(parsed[0], parsed[1], alive)
+
+    def present(self, role: str) -> set[str]:
+        with self._cond:
+            return {i for r, i in self._present if r == role}
+
+    def is_alive(self, role: str, ident: str) -> bool:
+        with self._cond:
+            return (role, ident) in self._present
+
+    def seen(self, role: str, ident: str) -> bool:
+        with self._cond:
+            return (role, ident) in self._ever
+
+    def wait_for(self, wanted: Iterable[tuple[str, str]], timeout: float,
+                 stop: threading.Event | None = None) -> set[tuple[str, str]]:
+        """Wait until every wanted token is present; returns those still missing (empty = all there)."""
+        wanted = set(wanted)
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                missing = wanted - self._present
+                left = deadline - time.monotonic()
+                if not missing or left <= 0 or (stop is not None and stop.is_set()):
+                    return missing
+                self._cond.wait(min(left, 0.1))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """Open a session, turning Zenoh's error (e.g. a port already in use) into SessionConfigError."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        eps = conf.get_json("listen/endpoints")
+        raise SessionConfigError(f"cannot open a Zenoh session (listen {eps}): {exc}") from None

@@ -1,0 +1,412 @@
+"""The world process: HDV truth and sensor readings over Zenoh, the run's clock, and its scorekeeper.
+
+``python -m itsobs_mesh.runtime.world --scenario FILE --run RUN [--mode lockstep|realtime]``
+
+It steps the very same :class:`itsobs_mesh.world.World` as ``simulate`` (all randomness of a run is
+drawn here, seeded), and each step publishes every AV's reading on ``world/sensor/<id>`` (an AV
+without sensors gets an empty one: it is also the step tick) and the truth on ``world/truth``
+(the recorder's; AVs never subscribe to it).
+
+Clock: *lockstep* — step k+1 is published once every AV whose liveliness token is present has
+published its message of step k (an AV that vanishes is no longer waited for; a live one silent
+for ``--stall-timeout`` is given up on, logged).  *realtime* — step k is published at t0 + (k−1)·dt
+of wall-clock time whatever the AVs do; AVs wait for neighbours ``deadline_fraction``·dt at most.
+
+Scorekeeping: it subscribes to ``av/*/msg`` and ``av/*/final`` (the estimates x̂_{j,k-1|k-1} ride
+on the step-k messages), so it knows every AV's MSE — it is the only process that holds both truth
+and estimates; the AVs never see truth.  It publishes :class:`codec.Progress` on
+``world/progress`` (≤ 10 per second and at the end), answers ``world/status`` and writes the
+result (JSON, and an ``.npz`` with the MSE, estimates and truth series) when the run is done.
+
+It starts only after every scenario AV's liveliness token is present, every AV reports ``ready``
+in its status (it has seen its neighbours), and — with ``--wait-start`` — the launcher said
+``ctl/start``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from itsobs_mesh.metrics import mse as mse_of
+from itsobs_mesh.metrics import steady_state
+from itsobs_mesh.scenario import Scenario, load_scenario
+from itsobs_mesh.world import World
+from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime.agent import install_signal_handlers, setup_logging
+from itsobs_mesh.runtime.keys import Keys
+from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
+
+log = logging.getLogger("itsobs_mesh.world")
+
+MODES = ("lockstep", "realtime")
+PROGRESS_PERIOD_S = 0.1
+
+
+class WorldProcess:
+    def __init__(self, scenario: Scenario, keys: Keys, mode: str = "lockstep", steps: int | None = None,
+                 seed: int | None = None, wait_start: bool = False, launcher: str | None = None,
+                 stall_timeout: float = 10.0, join_timeout: float = 120.0, deadline_fraction: float = 0.8):
+        if mode not in MODES:
+            raise ValueError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
+        if not 0 < deadline_fraction <= 1:
+            raise ValueError(f"--deadline-fraction {deadline_fraction}: expected a number in (0, 1]")
+        self.scenario = scenario
+        self.keys = keys
+        self.mode = mode
+        self.steps = scenario.steps if steps is None else steps
+        if self.steps < 1:
+            raise ValueError(f"--steps {self.steps}: expected at least 1")
+        self.seed = scenario.seed if seed is None else seed
+        self.world = World(scenario, self.seed)
+        self.ids = scenario.av_ids
+        self.idx = {a: i for i, a in enumerate(self.ids)}
+        self.n = len(self.ids)
+        self.dim = self.world.x.size
+        self.wait_start = wait_start
+        self.launcher = launcher
+        self.stall_timeout = stall_timeout
+        self.join_timeout = join_timeout
+        self.deadline_ms = deadline_fraction * scenario.dt * 1000.0 if mode == "realtime" else 0.0
+        self.stop = threading.Event()
+        self.started = threading.Event()
+        self.cond = threading.Condition()
+        self.latest = {a: 0 for a in self.ids}  # highest step whose message each AV has published
+        self.per_step_msgs = np.zeros(self.steps + 2, dtype=int)  # AV messages seen per step
+        self.est = np.full((self.steps + 1, self.n, self.dim), np.nan)
+        self.est[0] = 0.0  # every AV starts from x̂_0 = 0, as in simulate
+        self.truth = np.zeros((self.steps + 1, self.dim))
+        self.truth[0] = self.world.x
+        self.finals: set[str] = set()
+        self.decode_errors = 0
+        self.k = 0
+        self.overruns = 0
+        self.stalls = 0
+        self.t_start = self.t_end = None
+        self.done = False
+        self.exit_reason = ""
+        self.live: Liveliness | None = None
+
+    # ----------------------------------------------------------------- callbacks
+    def _record(self, key: str, leaf: str, payload: bytes) -> None:
+        av = self.keys.av_of(key, leaf)
+        if av not in self.idx:
+            self._bad(key, "not the key of a scenario AV")
+            return
+        try:
+            m = codec.decode_av_message(payload, sender=av, dim=self.dim)
+        except codec.CodecError as exc:
+            self._bad(key, str(exc))
+            return
+        s = m.step
+        if not 1 <= s <= self.steps + 1 or (leaf == "final") != (s == self.steps + 1):
+            self._bad(key, f"step {s} out of range for a {leaf} message of a {self.steps}-step run")
+            return
+        with self.cond:
+            self.est[s - 1, self.idx[av]] = m.estimate
+            if leaf == "msg":
+                self.per_step_msgs[s] += 1
+                self.latest[av] = max(self.latest[av], s)
+            else:
+                self.finals.add(av)
+            self.cond.notify_all()
+
+    def _bad(self, key: str, reason: str) -> None:
+        with self.cond:
+            self.decode_errors += 1
+        log.warning("world: dropped message on %s: %s", key, reason)
+
+    def _on_msg(self, sample) -> None:
+        self._record(str(sample.key_expr), "msg", sample.payload.to_bytes())
+
+    def _on_final(self, sample) -> None:
+        self._record(str(sample.key_expr), "final", sample.payload.to_bytes())
+
+    def _on_ctl(self, sample) -> None:
+        try:
+            c = codec.decode_control(sample.payload.to_bytes())
+        except codec.CodecError as exc:
+            self._bad(str(sample.key_expr), str(exc))
+            return
+        if c.command == "start":
+            self.started.set()
+        elif c.command == "stop":
+            self.exit_reason = "stopped by ctl/stop"
+            self.stop.set()
+        with self.cond:
+            self.cond.notify_all()
+
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        if not alive and role == "launcher" and ident == self.launcher:
+            self.exit_reason = "the launcher's liveliness token went away"
+            self.stop.set()
+        with self.cond:
+            self.cond.notify_all()
+
+    def _on_status(self, query) -> None:
+        try:
+            query.reply(self.keys.world_status, json.dumps(self.status()).encode())
+        except Exception as exc:
+            log.debug("world: status reply failed: %s", exc)
+
+    # ----------------------------------------------------------------- reports
+    def live_avs(self) -> tuple[str, ...]:
+        present = self.live.present("av") if self.live else set()
+        return tuple(a for a in self.ids if a in present)
+
+    def mse_series(self) -> np.ndarray:
+        d = self.est - self.truth[:, None, :]
+        return (d**2).mean(axis=2)  # NaN where an estimate never arrived
+
+    def worst_mse(self) -> float:
+        with self.cond:
+            s = min(self.k, max(self.latest.values()) - 1) if not self.done else self.steps
+            row = self.est[max(s, 0)]
+            t = self.truth[max(s, 0)]
+        vals = [mse_of(e, t) for e in row if np.all(np.isfinite(e))]
+        return max(vals) if vals else float("nan")
+
+    def progress(self) -> codec.Progress:
+        return codec.Progress(self.k, self.steps, self.live_avs(), self.worst_mse(), self.done)
+
+    def status(self) -> dict:
+        p = self.progress()
+        return {"role": "world", "run": self.keys.run, "pid": os.getpid(), "mode": self.mode,
+                "step": p.step, "steps": p.steps, "live": list(p.live), "worst_mse": p.worst_mse,
+                "done": p.done, "decode_errors": self.decode_errors, "started": self.started.is_set()}
+
+    def result(self) -> dict:
+        mse = self.mse_series()
+        per_av = {}
+        for a, av in enumerate(self.ids):
+            col = mse[1:, a]
+            finite = col[np.isfinite(col)]
+            per_av[av] = {"mse_steady": steady_state(col),
+                          "mse_final": float(col[-1]) if np.isfinite(col[-1]) else (float(finite[-1]) if finite.size else None),
+                          "steps_with_estimate": int(finite.size)}
+        counts = self.per_step_msgs[1:self.k + 1]
+        wall = (self.t_end or time.monotonic()) - (self.t_start or time.monotonic())
+        return {
+            "scenario": self.scenario.name, "run_id": self.keys.run, "mode": self.mode,
+            "steps": self.k, "steps_requested": self.steps, "seed": self.seed, "dt": self.scenario.dt,
+            "completed": self.done, "wall_s": wall, "steps_per_s": self.k / wall if wall > 0 else None,
+            "per_av": per_av,
+            "messages_per_step": float(counts.mean()) if counts.size else 0.0,
+            "messages_per_step_min": int(counts.min()) if counts.size else 0,
+            "world_decode_errors": self.decode_errors, "world_overruns": self.overruns,
+            "world_stalls": self.stalls, "exit_reason": self.exit_reason,
+        }
+
+    # ----------------------------------------------------------------- the run
+    def run(self, session) -> int:
+        keys = self.keys
+        subs = [session.declare_subscriber(keys.all_msgs, self._on_msg),
+                session.declare_subscriber(keys.all_finals, self._on_final),
+                session.declare_subscriber(keys.all_ctl, self._on_ctl)]
+        sensor_pubs = {a: session.declare_publisher(keys.sensor(a)) for a in self.ids}
+        truth_pub = session.declare_publisher(keys.truth)
+        progress_pub = session.declare_publisher(keys.progress)
+        queryable = session.declare_queryable(keys.world_status, self._on_status)
+        self.live = Liveliness(session, keys, self._on_alive)
+        token = session.liveliness().declare_token(keys.alive("world", "world"))
+        reporter = threading.Thread(target=self._report, args=(progress_pub,), daemon=True)
+        try:
+            if not self._wait_ready(session):
+                return 3 if "join-timeout" in self.exit_reason else 0
+            reporter.start()
+            self._steps(sensor_pubs, truth_pub)
+            self._collect_finals()
+            self.t_end = time.monotonic()
+            self.done = self.k == self.steps
+            progress_pub.put(codec.encode_progress(self.progress()))
+            if self.launcher is not None:
+                # stay (and keep answering status) until the launcher says stop or goes away, so the
+                # agents, which leave when the world's token disappears, can still be queried
+                self.stop.wait()
+            return 0
+        finally:
+            self.stop.set()
+            if reporter.is_alive():
+                reporter.join(1.0)
+            token.undeclare()
+            self.live.close()
+            queryable.undeclare()
+            for p in (*sensor_pubs.values(), truth_pub, progress_pub):
+                p.undeclare()
+            for s in subs:
+                s.undeclare()
+
+    def _report(self, pub) -> None:
+        while not self.stop.wait(PROGRESS_PERIOD_S):
+            try:
+                pub.put(codec.encode_progress(self.progress()))
+            except Exception as exc:  # session closing under us
+                log.debug("world: progress put failed: %s", exc)
+                return
+
+    def _wait_ready(self, session) -> bool:
+        deadline = time.monotonic() + self.join_timeout
+        wanted = {("av", a) for a in self.ids}
+        if self.wait_start:
+            while not self.started.wait(0.05):
+                if self.stop.is_set():
+                    return False
+                if time.monotonic() > deadline:
+                    self.exit_reason = f"no ctl/start within --join-timeout {self.join_timeout:g} s"
+                    return False
+        missing = self.live.wait_for(wanted, max(0.0, deadline - time.monotonic()), self.stop)
+        if missing:
+            if not self.stop.is_set():
+                self.exit_reason = (f"AVs {', '.join(sorted(i for _, i in missing))} did not appear within "
+                                    f"--join-timeout {self.join_timeout:g} s")
+            return False
+        pending = set(self.ids)
+        while pending and not self.stop.is_set():
+            if time.monotonic() > deadline:
+                self.exit_reason = f"AVs {', '.join(sorted(pending))} not ready within --join-timeout {self.join_timeout:g} s"
+                return False
+            for reply in session.get(self.keys.all_status, timeout=1.0):
+                try:
+                    st = json.loads(reply.ok.payload.to_bytes())
+                except Exception:
+                    continue
+                if st.get("ready") and st.get("av") in pending:
+                    pending.discard(st["av"])
+            if pending:
+                time.sleep(0.02)
+        return not self.stop.is_set()
+
+    def _publish_step(self, sensor_pubs, truth_pub) -> None:
+        k, x, readings = self.world.step()
+        self.truth[k] = x
+        now = time.time()
+        truth_pub.put(codec.encode_truth(codec.Truth(k, x)))
+        for a, pub in sensor_pubs.items():
+            r = codec.SensorReading(k, a, self.steps, readings.get(a), now, self.deadline_ms)
+            pub.put(codec.encode_sensor(r))
+        with self.cond:
+            self.k = k
+
+    def _steps(self, sensor_pubs, truth_pub) -> None:
+        self.t_start = time.monotonic()
+        dt = self.scenario.dt
+        for k in range(1, self.steps + 1):
+            if self.stop.is_set():
+                return
+            if self.mode == "realtime":
+                due = self.t_start + (k - 1) * dt
+                wait = due - time.monotonic()
+                if wait > 0:
+                    if self.stop.wait(wait):
+                        return
+                elif wait < -0.5 * dt:
+                    self.overruns += 1
+                self._publish_step(sensor_pubs, truth_pub)
+                continue
+            self._publish_step(sensor_pubs, truth_pub)
+            self._barrier(k)
+
+    def _barrier(self, k: int) -> None:
+        """Lockstep: wait until every live AV has published its message of step k."""
+        deadline = time.monotonic() + self.stall_timeout
+        with self.cond:
+            while not self.stop.is_set():
+                present = self.live.present("av")
+                waiting = [a for a in self.ids if a in present and self.latest[a] < k]
+                if not waiting:
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.stalls += 1
+                    log.warning("world: step %d: gave up waiting for %s after %.1f s", k, ", ".join(waiting),
+                                self.stall_timeout)
+                    return
+                self.cond.wait(min(left, 0.2))
+
+    def _collect_finals(self, timeout: float = 5.0) -> None:
+        """After the last step, wait (bounded) for every live AV's final posterior."""
+        if self.mode == "realtime":
+            self.stop.wait(self.scenario.dt)  # the last step's deadline
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                present = self.live.present("av")
+                missing = [a for a in self.ids if a in present and a not in self.finals]
+                left = deadline - time.monotonic()
+                if not missing or left <= 0 or self.exit_reason:
+                    return
+                self.cond.wait(min(left, 0.1))
+
+
+def write_result(wp: WorldProcess, path: str | Path) -> None:
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(wp.result(), indent=1, allow_nan=True))
+    os.replace(tmp, path)
+    npz = path.with_suffix(".npz")
+    np.savez(npz, mse=wp.mse_series(), estimates=wp.est, truth=wp.truth, av_ids=np.array(wp.ids))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="itsobs-mesh world", description="Run the world process of a scenario.")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--run", "--run-id", dest="run", default=None, help="run id (default: the scenario's name)")
+    p.add_argument("--mode", choices=MODES, default="lockstep")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--result", metavar="FILE", help="write the result JSON here (and FILE's .npz beside it)")
+    p.add_argument("--wait-start", action="store_true", help="start only on ctl/start")
+    p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--stall-timeout", type=float, default=10.0)
+    p.add_argument("--join-timeout", type=float, default=120.0)
+    p.add_argument("--deadline-fraction", type=float, default=0.8,
+                   help="realtime: AVs wait this fraction of dt for their neighbours")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import zenoh
+
+    args = build_parser().parse_args(argv)
+    setup_logging()
+    zenoh.init_log_from_env_or("warn")
+    try:
+        scenario = load_scenario(args.scenario)
+        wp = WorldProcess(scenario, Keys(args.run or scenario.name), args.mode, args.steps, args.seed,
+                          args.wait_start, args.launcher, args.stall_timeout, args.join_timeout,
+                          args.deadline_fraction)
+        conf = make_config(args.listen, args.connect, args.zenoh_config)
+    except (ValueError, OSError) as exc:
+        print(f"itsobs-mesh world: error: {exc}", file=sys.stderr)
+        return 2
+    install_signal_handlers(wp.stop)
+    try:
+        session = open_session(conf)
+    except SessionConfigError as exc:
+        print(f"itsobs-mesh world: error: {exc}", file=sys.stderr)
+        return 1
+    try:
+        rc = wp.run(session)
+    finally:
+        session.close()
+    if args.result:
+        write_result(wp, args.result)
+    if wp.exit_reason and not wp.done:
+        print(f"itsobs-mesh world: {wp.exit_reason} (at step {wp.k})", file=sys.stderr)
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
