@@ -139,9 +139,8 @@ def serve(conf: zenoh.Config, stop: threading.Event, *, announce=print) -> None:
             pass
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="itsobs-mesh router",
-                                description="Run a Zenoh router (itsobs agents on other hosts connect to it).")
+def add_router_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``itsobs-mesh router`` (for cli.py's subparser)."""
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN}; "
                         f"use tcp/0.0.0.0:7447 or tls/0.0.0.0:7447 to accept other hosts)")
@@ -149,12 +148,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="another router to link to, repeatable (multi-site layouts)")
     p.add_argument("--config", metavar="FILE",
                    help="Zenoh JSON5 config, e.g. deploy/zenoh/router.json5 or secured-router.json5")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="itsobs-mesh router",
+                                description="Run a Zenoh router (itsobs agents on other hosts connect to it).")
+    add_router_arguments(p)
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``itsobs-mesh router``: run until SIGINT/SIGTERM, then close cleanly and return 0."""
-    args = build_parser().parse_args(argv)
+def run_router(args: argparse.Namespace) -> int:
+    """Run until SIGINT/SIGTERM, then close cleanly: 0; bad config: 2; cannot open (port busy): 1."""
     zenoh.init_log_from_env_or("warn")
     try:
         conf = router_config(listen=args.listen, config_file=args.config, connect=args.connect)
@@ -166,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         serve(conf, stop, announce=lambda line: print(line, flush=True))
     except zenoh.ZError as exc:
-        print(f"itsobs-mesh router: error: cannot start router on "
+        print(f"itsobs-mesh router: error: cannot start a router on "
               f"{' '.join(listen_endpoints(conf))}: {exc}", file=sys.stderr)
         return 1
     finally:
@@ -174,6 +178,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(sig, handler)
     print("itsobs-mesh router: stopped", flush=True)
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``itsobs-mesh router [--listen tcp/IP:PORT] [--config FILE] [--connect ENDPOINT]``."""
+    return run_router(build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

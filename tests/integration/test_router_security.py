@@ -17,6 +17,7 @@ import json
 import shutil
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -101,6 +102,16 @@ def test_router_main_joins_clients_and_stops_on_sigint():
         r.proc.send_signal(signal.SIGINT)
         assert r.proc.wait(10) == 0
         assert "stopped" in r.rest_of_stdout()
+
+
+def test_router_on_a_busy_port_fails_with_a_clear_error():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    with RouterProcess(["--listen", ep]):
+        second = subprocess.run([sys.executable, "-m", "itsobs_mesh.runtime.router", "--listen", ep],
+                                capture_output=True, text=True, timeout=30, cwd=REPO)
+    assert second.returncode == 1
+    assert f"cannot start a router on {ep}" in second.stderr
 
 
 def test_loopback_peers_through_router_config_file(tmp_path):
@@ -256,11 +267,13 @@ def test_liveliness_and_status_cannot_be_spoofed(secured):
 def test_pki_backends_make_certificates_zenoh_accepts(backend, tmp_path):
     if backend == "openssl" and shutil.which("openssl") is None:
         pytest.skip("openssl CLI not on PATH")
-    pki = security.generate_test_pki(tmp_path, ("127.0.0.1",), backend=backend)
+    first = security.generate_test_pki(tmp_path, ("127.0.0.1",), backend=backend)
+    pki = security.generate_test_pki(tmp_path, ("127.0.0.1",), backend=backend, ca=first, name="second")
+    assert pki.ca_cert == first.ca_cert and pki.router_cert != first.router_cert
     creds = security.make_credentials(AVS)
     dictionary = security.write_dictionary(tmp_path / "credentials.txt", creds.values())
     port = free_port()
-    conf = security.secured_router([f"tls/127.0.0.1:{port}"], dictionary, pki, AVS)
+    conf = security.secured_router([f"tls/127.0.0.1:{port}"], dictionary, pki, AVS)   # cert from the reused CA
     with session(conf) as router_session, \
             session(security.secured_client([f"tls/127.0.0.1:{port}"], creds["av-b"], pki.ca_cert)) as c:
         assert c.info.routers_zid() == [router_session.info.zid()]
