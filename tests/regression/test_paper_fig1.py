@@ -79,3 +79,11 @@ def test_cd_failure_hdv1_error_grows_at_a_b_c_and_recovers(runs):
     # after the repair the error comes back down to its pre-fault level
     end = r.hdv_error[-100:, :, h1].mean(axis=0)
     assert (end[:3] < 10 * before[:3]).all()
+
+
+def test_cd_failure_alarm_names_a_b_c_and_clears_on_repair(runs):
+    alarms = {a.hdv: a for a in runs["cd-failure"].alarms}
+    assert alarms["hdv1"].avs == ("a", "b", "c") and alarms["hdv1"].step == 800
+    assert alarms["hdv1"].cleared_step == 1400
+    assert alarms["hdv2"].avs == ("d",)  # d loses HDV 2 too: its only route to a and b is through c
+    assert runs["paper-fig4-link-bc"].alarms == () and runs["paper-fig5-av-b"].alarms == ()
