@@ -13,7 +13,7 @@ from typing import Callable
 import numpy as np
 
 from itsobs_mesh.alarms import Alarm, AlarmTracker
-from itsobs_mesh.design import Design, simple_design
+from itsobs_mesh.design import Design, default_design
 from itsobs_mesh.faults import FaultState
 from itsobs_mesh.metrics import hdv_errors, is_diverged, mse, phases, steady_state
 from itsobs_mesh.network import Network
@@ -77,7 +77,7 @@ def simulate(
 ) -> SimulationResult:
     steps = scenario.steps if steps is None else steps
     seed = scenario.seed if seed is None else seed
-    design = design or simple_design(scenario)
+    design = design or default_design(scenario)
     params = design.params(scenario)
     world = World(scenario, seed)
     av_ids = scenario.av_ids
