@@ -73,6 +73,7 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
+import warnings  # noqa: E402
 from collections.abc import Iterable, Mapping, Sequence  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -778,7 +779,9 @@ def read_recording(path: str | Path) -> Recording:
     if not path.is_file():
         raise RecordingError(f"{path}: no such recording")
     try:
-        reader = rr.chunk.RrdReader(path)
+        with warnings.catch_warnings():  # a footer-less file (writer killed, or still writing) is expected here
+            warnings.filterwarnings("ignore", message="RRD file has no footer")
+            reader = rr.chunk.RrdReader(path)
         stores = reader.recordings()
         if not stores:
             raise RecordingError(f"{path}: holds no recording")

@@ -1,0 +1,304 @@
+"""The Rerun recording: written, read back with rr.chunk.RrdReader, verified, repaired after SIGKILL, reported."""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from itsobs_mesh import metrics
+from itsobs_mesh.runtime import recording as R
+
+AVS = ("a", "b", "c", "d")
+HDVS = ("hdv1", "hdv2")
+LINKS = [("a", "b"), ("a", "c"), ("b", "c"), ("c", "d")]
+ARCS = {(u, v): "up" for x, y in LINKS for u, v in ((x, y), (y, x))}
+SENSING = [("d", "hdv1"), ("a", "hdv2"), ("b", "hdv2")]
+STEPS = 80
+FAULT_BC, FAULT_B = 25, 50  # link b<->c down at 25, AV b killed at 50
+
+
+def synthetic(seed: int = 7):
+    """A made-up run: MSE/error series, positions, and the expected graph states and events."""
+    rng = np.random.default_rng(seed)
+    mse = rng.lognormal(0.0, 1.0, size=(STEPS + 1, len(AVS)))
+    mse[FAULT_B:, AVS.index("b")] = np.nan  # b is dead from step 50 on
+    err = rng.lognormal(0.0, 1.0, size=(STEPS + 1, len(AVS), len(HDVS)))
+    truth = rng.normal(size=(STEPS + 1, len(HDVS), 2)) * 10
+    est = truth[:, None] + rng.normal(size=(STEPS + 1, len(AVS), len(HDVS), 2))
+    return mse, err, truth, est
+
+
+def write_synthetic(path: Path, **kw) -> tuple:
+    mse, err, truth, est = synthetic()
+    arcs = dict(ARCS)
+    nodes = {a: "alive" for a in AVS}
+    with R.RunRecording(path, "unit-run", AVS, HDVS, dt=0.05, **kw) as w:
+        w.log_scenario({"name": "unit", "steps": STEPS}, {"spectral_radius": 0.93, "bounds": {"a": 0.5}})
+        logged = [w.log_graph(0, nodes, arcs, SENSING)]
+        for k in range(STEPS + 1):
+            if k == FAULT_BC:
+                arcs[("b", "c")] = arcs[("c", "b")] = "down"
+                w.log_event(k, "link-down", "b<->c", "link-down b<->c", "WARN")
+                w.log_event(k, "alarm", "hdv2", "nobody loses hdv2", "INFO", data={"hdv": "hdv2", "avs": []})
+            if k == FAULT_B:
+                nodes["b"] = "dead"
+                w.log_event(k, "kill", "b", "kill b", "ERROR")
+            logged.append(w.log_graph(k, nodes, arcs, SENSING))  # unchanged graphs are not re-logged
+            alive = [i for i, a in enumerate(AVS) if np.isfinite(mse[k, i])]
+            w.log_step(
+                k,
+                mse={AVS[i]: mse[k, i] for i in alive},
+                error={AVS[i]: {h: err[k, i, j] for j, h in enumerate(HDVS)} for i in alive},
+                truth={h: truth[k, j] for j, h in enumerate(HDVS)},
+                estimates={AVS[i]: {h: est[k, i, j] for j, h in enumerate(HDVS)} for i in alive},
+            )
+    return mse, err, truth, est, logged
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "unit.rrd"
+    # a tiny buffer forces many flushes, so reading back must stitch many chunks together
+    data = write_synthetic(path, max_buffer_steps=7, autoflush=False)
+    return path, data
+
+
+def test_one_mse_series_per_av_with_one_value_per_step(recorded):
+    path, (mse, err, truth, est, _) = recorded
+    rec = R.read_recording(path)
+    assert rec.run_id == "unit-run" and rec.av_ids == AVS and rec.hdv_ids == HDVS
+    assert set(rec.mse) == set(AVS)
+    for i, a in enumerate(AVS):
+        expected_steps = np.flatnonzero(np.isfinite(mse[:, i]))
+        s = rec.mse[a]
+        assert np.array_equal(s.steps, expected_steps), a
+        assert np.array_equal(s.values, mse[expected_steps, i]), a  # exact: float64 end to end
+        assert np.allclose(s.sim_time, expected_steps * 0.05)
+        for j, h in enumerate(HDVS):
+            assert np.array_equal(rec.error[(a, h)].values, err[expected_steps, i, j])
+        assert np.allclose(rec.estimates[a].positions, est[expected_steps, i], atol=1e-4)
+    assert np.array_equal(rec.truth.steps, np.arange(STEPS + 1))
+    assert np.allclose(rec.truth.positions, truth, atol=1e-4)
+
+
+def test_graph_changes_exactly_at_fault_steps(recorded):
+    path, (*_, logged) = recorded
+    rec = R.read_recording(path)
+    assert [g.step for g in rec.graph] == [0, FAULT_BC, FAULT_B]
+    assert sum(logged) == 3  # the writer skipped every unchanged graph
+    g0, g1, g2 = rec.graph
+    assert set(g0.arcs.values()) == {"up"} and set(g0.nodes.values()) == {"alive"}
+    assert {arc for arc, s in g1.arcs.items() if s == "down"} == {("b", "c"), ("c", "b")}
+    assert g1.nodes["b"] == "alive" and g2.nodes["b"] == "dead"
+    assert sorted(g2.sensing) == sorted(SENSING)
+
+
+def test_events_and_static_documents_present(recorded):
+    path, _ = recorded
+    rec = R.read_recording(path)
+    got = [(e.step, e.kind, e.target, e.level, e.boundary) for e in rec.events]
+    assert got == [
+        (FAULT_BC, "link-down", "b<->c", "WARN", True),
+        (FAULT_BC, "alarm", "hdv2", "INFO", False),
+        (FAULT_B, "kill", "b", "ERROR", True),
+    ]
+    assert rec.events[1].data == {"hdv": "hdv2", "avs": []}
+    assert rec.scenario == {"name": "unit", "steps": STEPS}
+    assert rec.certificate["spectral_radius"] == 0.93
+    assert rec.has_blueprint
+
+
+def test_default_blueprint_has_the_four_views(recorded):
+    import rerun as rr
+
+    reader = rr.chunk.RrdReader(recorded[0])
+    views = {}
+    for ch in reader.stream(store=reader.blueprints()[0]):
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            kind = rb.column("ViewBlueprint:class_identifier").to_pylist()[0][0]
+            views[rb.column("ViewBlueprint:space_origin").to_pylist()[0][0]] = kind
+    assert views == {"/mse": "TimeSeries", "/error": "TimeSeries", "/graph": "Graph", "/world": "2D",
+                     "/events": "TextLog", "/scenario": "TextDocument"}
+
+
+def test_closed_file_verifies(recorded):
+    ok, msg = R.verify(recorded[0])
+    assert ok, msg
+
+
+def test_report_splits_phases_at_boundary_events(recorded):
+    path, (mse, *_) = recorded
+    rep = R.report(path)
+    expected = metrics.phases(mse, AVS, [(FAULT_BC, ["link-down b<->c"]), (FAULT_B, ["kill b"])], STEPS)
+    assert [dict(p) for p in rep.phases] == expected
+    assert [(p["start_step"], p["end_step"]) for p in rep.phases] == [(1, FAULT_BC - 1), (FAULT_BC, FAULT_B - 1), (FAULT_B, STEPS)]
+    assert rep.phases[2]["per_av"]["b"]["mse_mean"] is None
+    seg = mse[FAULT_BC:FAULT_B, 0]
+    assert rep.phases[1]["per_av"]["a"]["mse_mean"] == pytest.approx(seg.mean(), rel=1e-12)
+    assert rep.alarms[0]["step"] == FAULT_BC and rep.alarms[0]["cleared_step"] is None
+    table = rep.table()
+    assert "link-down b<->c" in table and "kill b" in table
+
+
+def test_report_reproduces_simulate_json(tmp_path):
+    from itsobs_mesh.scenario import load_scenario
+    from itsobs_mesh.simulate import simulate
+
+    root = Path(__file__).resolve().parents[2]
+    sc = load_scenario(root / "deploy/scenarios/cd-failure.toml")
+    result = simulate(sc)
+    path = R.record_simulation(result, tmp_path / "cd.rrd")
+    rep = R.report(path).to_json()
+    summary = result.summary()
+    assert rep["phases"] == summary["phases"]
+    assert rep["diverged"] == summary["diverged"]
+    assert any(not d["bounded"] for d in rep["phases"][1]["per_av"].values())  # cd down: HDV 1 is lost
+    rec = R.read_recording(path)
+    assert [g.step for g in rec.graph] == [0] + sorted({f.at for f in sc.faults})
+
+
+def test_bad_input_names_file_and_field(tmp_path):
+    path = tmp_path / "bad.rrd"
+    with pytest.raises(R.RecordingError, match="duplicate AV"):
+        R.RunRecording(path, "r", ["a", "a"], ["h"])
+    with R.RunRecording(path, "r", ["a", "b"], ["h"], autoflush=False) as w:
+        with pytest.raises(R.RecordingError, match=r"bad\.rrd: mse at step 0: unknown AV 'z'"):
+            w.log_step(0, mse={"z": 1.0})
+        with pytest.raises(R.RecordingError, match=r"estimates\[a\] at step 0: missing HDV\(s\) h"):
+            w.log_step(0, estimates={"a": {}})
+        w.log_step(0, mse={"a": 1.0})
+        with pytest.raises(R.RecordingError, match="step 0 after step 0"):
+            w.log_step(0, mse={"a": 1.0})
+        with pytest.raises(R.RecordingError, match="state 'zombie'"):
+            w.log_graph(1, {"a": "zombie"}, {})
+        with pytest.raises(R.RecordingError, match="level"):
+            w.log_event(1, "kill", "a", level="LOUD")
+    with pytest.raises(R.RecordingError, match="closed"):
+        w.log_step(5, mse={"a": 1.0})
+    other = tmp_path / "not.rrd"
+    other.write_bytes(b"not a recording at all")
+    with pytest.raises(R.RecordingError, match="not.rrd"):
+        R.read_recording(other)
+    with pytest.raises(R.RecordingError, match="no such recording"):
+        R.repair(tmp_path / "missing.rrd")
+
+
+def test_partial_truth_rejected_without_buffering(tmp_path):
+    with R.RunRecording(tmp_path / "t.rrd", "r", ["a"], ["h1", "h2"], autoflush=False) as w:
+        with pytest.raises(R.RecordingError, match=r"truth at step 3: missing HDV\(s\) h2"):
+            w.log_step(3, mse={"a": 1.0}, truth={"h1": (0, 0)})
+        w.log_step(3, mse={"a": 2.0})  # the rejected call left nothing behind
+    assert R.read_recording(tmp_path / "t.rrd").mse["a"].values.tolist() == [2.0]
+
+
+WRITER = textwrap.dedent(
+    """
+    import sys, time
+    from itsobs_mesh.runtime.recording import RunRecording
+    w = RunRecording(sys.argv[1], "killed-run", ["a", "b"], ["h"], dt=0.05, flush_interval_s=0.2)
+    w.log_graph(0, {"a": "alive", "b": "alive"}, {("a", "b"): "up", ("b", "a"): "up"}, [("a", "h")])
+    w.log_event(0, "start", "run", "run started")
+    k = 0
+    while True:
+        w.log_step(k, mse={"a": float(k), "b": 2.0 * k}, truth={"h": (k, 0.0)})
+        print(k, time.monotonic(), flush=True)
+        k += 1
+        time.sleep(0.004)
+    """
+)
+
+
+def test_sigkilled_writer_leaves_repairable_file_losing_under_a_second(tmp_path):
+    path = tmp_path / "killed.rrd"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True)
+    printed: list[tuple[int, float]] = []
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (not printed or printed[-1][0] < 400):
+            ready, _, _ = select.select([proc.stdout], [], [], 1.0)
+            if ready:
+                line = proc.stdout.readline()
+                if not line:
+                    break
+                k, t = line.split()
+                printed.append((int(k), float(t)))
+        assert printed and printed[-1][0] >= 400, "writer did not get going in time"
+        proc.send_signal(signal.SIGKILL)
+        t_kill = time.monotonic()
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+        proc.stdout.close()
+    assert proc.returncode == -signal.SIGKILL
+
+    ok, _ = R.verify(path)
+    assert not ok  # no footer: the writer never closed it
+    before = R.read_recording(path)  # still readable as it is
+    result = R.repair(path)
+    ok, msg = R.verify(path)
+    assert ok, msg
+    rec = R.read_recording(path)
+    assert rec.mse["a"].steps.size >= before.mse["a"].steps.size
+    last_in_file = int(rec.mse["a"].steps.max())
+    # every step the writer had finished more than a second before the kill is in the file
+    must_have = max(k for k, t in printed if t <= t_kill - 1.0)
+    assert last_in_file >= must_have, (last_in_file, must_have, result)
+    print(f"SIGKILL: last step written {printed[-1][0]}, last step in repaired file {last_in_file}, "
+          f"lost {printed[-1][0] - last_in_file} steps = {t_kill - dict(printed).get(last_in_file, t_kill):.3f} s")
+    assert np.array_equal(rec.mse["a"].steps, np.arange(last_in_file + 1))
+    assert np.array_equal(rec.mse["b"].values, 2.0 * rec.mse["b"].steps)
+    assert [e.kind for e in rec.events] == ["start"] and [g.step for g in rec.graph] == [0]
+
+
+def test_cli_children_never_send_analytics(tmp_path):
+    """Without CI in the environment, the rerun CLI creates analytics session files; through this module it must not."""
+    env = {k: v for k, v in os.environ.items() if k not in ("CI", "FORCE_RERUN_ANALYTICS")}
+    env.update(XDG_DATA_HOME=str(tmp_path / "data"), XDG_CONFIG_HOME=str(tmp_path / "config"), HOME=str(tmp_path))
+    script = textwrap.dedent(
+        """
+        import os, sys
+        from itsobs_mesh.runtime import recording as R
+        assert os.environ["CI"] == "1"
+        with R.RunRecording(sys.argv[1], "r", ["a"], ["h"]) as w:
+            w.log_step(0, mse={"a": 1.0})
+        assert R.verify(sys.argv[1])[0]
+        """
+    )
+    subprocess.run([sys.executable, "-c", script, str(tmp_path / "x.rrd")], env=env, check=True, timeout=60)
+    analytics = [p for p in tmp_path.rglob("*") if "analytics" in str(p.relative_to(tmp_path)) and p.is_file()]
+    assert analytics == []
+
+
+def test_png_plots_show_every_av(recorded, tmp_path):
+    from PIL import Image
+
+    written = R.render_png(recorded[0], tmp_path / "png")
+    assert sorted(p.name for p in written) == ["error-hdv1.png", "error-hdv2.png", "mse.png"]
+    img = np.asarray(Image.open(tmp_path / "png" / "mse.png").convert("RGB"))
+    assert img.shape == (560, 1000, 3)
+    colours = {tuple(c) for c in img.reshape(-1, 3)}
+    for i in range(len(AVS)):
+        assert R.av_colour(i) in colours  # each AV's line (and legend entry) is drawn in its colour
+    assert (200, 30, 30) in colours  # fault markers
+
+
+def test_view_runs_the_viewer_with_analytics_off(recorded, tmp_path, monkeypatch):
+    fake = tmp_path / "fake-rerun"
+    log = tmp_path / "argv.txt"
+    fake.write_text(f'#!/bin/sh\necho "$CI $1" > {log}\n')
+    fake.chmod(0o755)
+    monkeypatch.setenv("RERUN_CLI_PATH", str(fake))
+    assert R.view(recorded[0]) == 0
+    assert log.read_text().split() == ["1", str(recorded[0])]
+    with pytest.raises(R.RecordingError, match="no such recording"):
+        R.view(tmp_path / "missing.rrd")
