@@ -1566,17 +1566,26 @@ def _bound(g: _IG, k: int, ext: "_Ext") -> LowerBound:
                       in_sets=names(fam_in), out_sets=names(fam_out) if g.directed else (), reason=reason)
 
 
-def _split_off(ext: _Ext, cands: _Cands, pos: np.ndarray, added: list[tuple[int, int]], max_tries: int = 40) -> int:
+def _split_off(
+    ext: _Ext, cands: _Cands, pos: np.ndarray, added: list[tuple[int, int]], max_tries: int = 40
+) -> tuple[int, int]:
     """Split off pairs of s-arcs into links, each checked admissible by min cut (Lovász / Mader).
 
-    Returns the number of s-arcs left unsplit (no admissible allowed partner was found).
+    Returns (s-arcs left unsplit because no admissible allowed partner was found, splits made
+    in the endgame without the one-flow admissibility test).
     """
     g, k, n = ext.g, ext.k, ext.n
     big = ext.big
     stuck = 0
 
-    def full_ok() -> bool:
-        return not ext.deficient(stop_at_first=True)
+    unchecked = 0
+
+    def endgame_ok() -> bool:
+        # below k remaining s-arcs the one-flow test would also count X = V; the final min-cut
+        # verification checks these last splits instead (and repairs if needed)
+        nonlocal unchecked
+        unchecked += 1
+        return True
 
     if not g.directed:
         if int(ext.m_out.sum()) % 2 == 1:  # parity: one more s-edge, at a least-degree AV
@@ -1587,7 +1596,7 @@ def _split_off(ext: _Ext, cands: _Cands, pos: np.ndarray, added: list[tuple[int,
             units = sorted((v for v in np.flatnonzero(ext.m_out).tolist() for _ in range(int(ext.m_out[v]))),
                            key=lambda v: pos[v])
             if not units:
-                return stuck
+                return stuck, unchecked
             u = units[0]
             D = len(units)
             rest = [units[(D // 2 + t) % D] for t in range(D)]
@@ -1606,7 +1615,7 @@ def _split_off(ext: _Ext, cands: _Cands, pos: np.ndarray, added: list[tuple[int,
                     val, _ = ext.flow({u: big(), v: big()}, {n: big()})
                     ok = val >= k
                 else:
-                    ok = full_ok()
+                    ok = endgame_ok()
                 if ok:
                     added.append((u, v))
                     done = True
@@ -1632,7 +1641,7 @@ def _split_off(ext: _Ext, cands: _Cands, pos: np.ndarray, added: list[tuple[int,
         tails = sorted((u for u in np.flatnonzero(ext.m_in).tolist() for _ in range(int(ext.m_in[u]))), key=lambda v: pos[v])
         heads = sorted((v for v in np.flatnonzero(ext.m_out).tolist() for _ in range(int(ext.m_out[v]))), key=lambda v: pos[v])
         if not tails or not heads:
-            return stuck + len(tails) + len(heads)
+            return stuck + len(tails) + len(heads), unchecked
         u = tails[0]
         D = len(heads)
         rest = [heads[(D // 2 + t) % D] for t in range(D)]
@@ -1654,7 +1663,7 @@ def _split_off(ext: _Ext, cands: _Cands, pos: np.ndarray, added: list[tuple[int,
                     val, _ = ext.flow({u: big(), v: big()}, {n: big()})
                     ok = val >= k
             else:
-                ok = full_ok()
+                ok = endgame_ok()
             if ok:
                 added.append((u, v))
                 done = True
@@ -1984,26 +1993,36 @@ def augment(
                 added.append((i, j))
         methods.append(f"networkx-k_edge_augmentation(k={kappa})")
         rounds = 1
-    if not use_nx or not _is_k_link(g, kappa):
-        if not use_nx and int(ext.m_out.sum()) > 0:
-            stuck = _split_off(ext, cands, pos, added)
-            methods.append("frank-splitting-off" + (f"({stuck} s-arcs unsplit)" if stuck else ""))
+    need_repair = False
+    if not use_nx and int(ext.m_out.sum() + ext.m_in.sum()) > 0:
+        stuck, unchecked = _split_off(ext, cands, pos, added)
+        methods.append("frank-splitting-off")
+        rounds = 1
+        need_repair = stuck > 0  # unchecked endgame splits are caught by the verification below
+    if need_repair:
         rounds += _link_augment(g, kappa, cands, ([], []), added)
-        if rounds > 1 or not methods:
-            methods.append("deficiency-pairing")
+        methods.append(f"deficiency-pairing({stuck} s-arcs unsplit)")
     if nodes:
         rounds += _node_augment(g, kappa, cands, added)
         methods.append("separator-linking")
-    if prune and added:
+    if prune and len(added) > lb.value:
         before = len(added)
         added = _prune(g, kappa, cands, added, nodes)
         if len(added) < before:
-            methods.append("pruned")
-    # verification by min cut, from scratch
-    ok = _is_k_node(g, kappa) if nodes else _is_k_link(g, kappa)
-    if not ok:  # pragma: no cover - would be a bug; never return an unverified result
+            methods.append(f"pruned({before - len(added)})")
+    # verification by min cut, from scratch: exact link connectivity (and node connectivity)
+    lam = _link_connectivity(g)[0]
+    if lam < kappa:
+        rounds += _link_augment(g, kappa, cands, ([], []), added)
+        methods.append("deficiency-pairing(endgame repair)")
+        if nodes:
+            rounds += _node_augment(g, kappa, cands, added)
+        lam = _link_connectivity(g)[0]
+    if lam < kappa or (nodes and not _is_k_node(g, kappa)):  # pragma: no cover - would be a bug
         raise AssertionError(f"augmentation failed its own min-cut verification for κ = {kappa}")
-    reached = _node_connectivity(g)[0] if nodes else _link_connectivity(g)[0]
+    reached = _node_connectivity(g)[0] if nodes else lam
+    if not methods:
+        methods.append("none-needed")
     links = tuple((g.nodes[i], g.nodes[j]) for i, j in added)
     return AugmentationResult(
         kappa_target=kappa,
