@@ -812,8 +812,10 @@ def read_recording(path: str | Path) -> Recording:
         times = _as_int(cols["sim_time"]) / 1e9 if "sim_time" in cols else steps.astype(float)
         rows = temporal.setdefault(ent, [])
         comp = [n for n in names if n not in ("step", "sim_time", "log_time")]
+        # row ids are TUIDs (big-endian time + counter): their byte order is the order of logging
+        rowids = rb.column("rerun.controls.RowId").to_pylist() if "rerun.controls.RowId" in rb.schema.names else [b""] * rb.num_rows
         for i in range(rb.num_rows):
-            row = {"step": int(steps[i]), "sim_time": float(times[i])}
+            row = {"step": int(steps[i]), "sim_time": float(times[i]), "_row": rowids[i]}
             for n in comp:
                 row[n] = _cell(cols[n], i)
             rows.append(row)
@@ -856,7 +858,7 @@ def read_recording(path: str | Path) -> Recording:
         graph.append(GraphState(r["step"], nodes, arcs, sense))
 
     events = []
-    for r in sorted(temporal.get("events", []), key=lambda r: r["step"]):
+    for r in sorted(temporal.get("events", []), key=lambda r: (r["step"], r["_row"])):
         if r.get("kind") is None:
             continue
         events.append(
@@ -940,21 +942,26 @@ class Report:
             lines.append(f"diverged over the whole run: {', '.join(self.diverged)}")
         for a in self.alarms:
             cleared = f", cleared at step {a['cleared_step']}" if a.get("cleared_step") is not None else ""
-            lines.append(f"alarm at step {a['step']}: {a['text']}{cleared}")
+            lines.append(f"alarm at step {a['step']}: {', '.join(a['avs']) or 'no AV'} cannot observe {a['hdv']}{cleared}")
         return "\n".join(lines)
 
 
 def _alarms(events: Sequence[Event]) -> list[dict[str, Any]]:
-    """Pair ``alarm`` events with the next ``alarm-cleared`` of the same target."""
+    """Alarms as ``simulate --json`` reports them: {step, hdv, avs, cleared_step}.
+
+    An ``alarm`` event opens one (``data`` carries ``hdv`` and ``avs``; the target is the HDV); the
+    next ``alarm-cleared`` event for the same HDV closes it.
+    """
     out: list[dict[str, Any]] = []
     open_: dict[str, dict[str, Any]] = {}
     for e in events:
+        hdv = str(e.data.get("hdv", e.target))
         if e.kind == "alarm":
-            a = {"step": e.step, "target": e.target, "text": e.text, "cleared_step": None, **{k: v for k, v in e.data.items() if k not in ("step", "cleared_step")}}
-            open_[e.target] = a
+            a = {"step": e.step, "hdv": hdv, "avs": list(e.data.get("avs", [])), "cleared_step": None}
+            open_[hdv] = a
             out.append(a)
-        elif e.kind in ("alarm-cleared", "alarm-clear") and e.target in open_:
-            open_.pop(e.target)["cleared_step"] = e.step
+        elif e.kind == "alarm-cleared" and hdv in open_:
+            open_.pop(hdv)["cleared_step"] = e.step
     return out
 
 
@@ -967,9 +974,10 @@ def report(path: str | Path) -> Report:
     rec = read_recording(path)
     steps_axis, mat = rec.mse_matrix()
     last = int(steps_axis[-1]) if steps_axis.size else 0
+    cuts = {e.step for e in rec.events if e.boundary}
     bounds: dict[int, list[str]] = {}
-    for e in rec.events:
-        if e.boundary:
+    for e in rec.events:  # a phase lists every event of its first step (faults, then their alarms)
+        if e.step in cuts:
             bounds.setdefault(e.step, []).append(e.text)
     phases = metrics.phases(mat, rec.av_ids, sorted(bounds.items()), last) if last >= 1 else []
     diverged = tuple(a for i, a in enumerate(rec.av_ids) if metrics.is_diverged(mat[1:, i]))
@@ -1190,6 +1198,23 @@ def record_simulation(result: Any, path: str | Path, *, run_id: str | None = Non
     def level(kind: str) -> str:
         return "WARN" if kind in ("link-down", "kill", "pause", "partition", "loss", "delay") else "INFO"
 
+    # result.events is the run's own event list: faults in schedule order, then the alarms they raised
+    # or cleared ("alarm: …", "alarm cleared: …"); replay it as is so the texts match simulate --json.
+    alarms = list(getattr(result, "alarms", ()))
+    by_step: dict[int, list[tuple[str, str, str, str, dict]]] = {}
+    pending = {k: list(v) for k, v in schedule.items()}
+    for k, text in result.events:
+        if text.startswith("alarm cleared: ") or text.startswith("alarm: "):
+            cleared = text.startswith("alarm cleared: ")
+            desc = text.split(": ", 1)[1]
+            match = next((a for a in alarms if a.describe() == desc and (a.cleared_step == k if cleared else a.step == k)), None)
+            data = {"hdv": match.hdv, "avs": list(match.avs)} if match is not None else {}
+            by_step.setdefault(k, []).append(("alarm-cleared" if cleared else "alarm", data.get("hdv", desc), text, "INFO" if cleared else "WARN", data))
+        else:
+            f = pending.get(k, []).pop(0) if pending.get(k) else None
+            kind = f.kind if f is not None else text.split(" ", 1)[0]
+            by_step.setdefault(k, []).append((kind, target(f) if f is not None else text, text, level(kind), {}))
+
     state = FaultState()
     with RunRecording(path, run_id, av_ids, hdv_ids, dt=sc.dt) as w:
         w.log_scenario(scenario_to_dict(sc), cert)
@@ -1197,7 +1222,8 @@ def record_simulation(result: Any, path: str | Path, *, run_id: str | None = Non
         for k in range(result.steps + 1):
             for f in schedule.get(k, []):
                 state = state.apply(f, base)
-                w.log_event(k, f.kind, target(f), f.describe(), level(f.kind))
+            for kind, tgt, text, lvl, data in by_step.get(k, []):
+                w.log_event(k, kind, tgt, text, lvl, data=data)
             if k in schedule:
                 w.log_graph(k, *graph_of(state), sensing)
             mse_k, err_k, est_k = {}, {}, {}

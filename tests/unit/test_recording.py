@@ -139,13 +139,15 @@ def test_closed_file_verifies(recorded):
 def test_report_splits_phases_at_boundary_events(recorded):
     path, (mse, *_) = recorded
     rep = R.report(path)
-    expected = metrics.phases(mse, AVS, [(FAULT_BC, ["link-down b<->c"]), (FAULT_B, ["kill b"])], STEPS)
+    # like simulate --json: a phase lists all events of its first step, the alarm included, but the
+    # alarm (boundary=False) alone would not have started a phase
+    expected = metrics.phases(mse, AVS, [(FAULT_BC, ["link-down b<->c", "nobody loses hdv2"]), (FAULT_B, ["kill b"])], STEPS)
     assert [dict(p) for p in rep.phases] == expected
     assert [(p["start_step"], p["end_step"]) for p in rep.phases] == [(1, FAULT_BC - 1), (FAULT_BC, FAULT_B - 1), (FAULT_B, STEPS)]
     assert rep.phases[2]["per_av"]["b"]["mse_mean"] is None
     seg = mse[FAULT_BC:FAULT_B, 0]
     assert rep.phases[1]["per_av"]["a"]["mse_mean"] == pytest.approx(seg.mean(), rel=1e-12)
-    assert rep.alarms[0]["step"] == FAULT_BC and rep.alarms[0]["cleared_step"] is None
+    assert rep.alarms == ({"step": FAULT_BC, "hdv": "hdv2", "avs": [], "cleared_step": None},)
     table = rep.table()
     assert "link-down b<->c" in table and "kill b" in table
 
@@ -162,6 +164,7 @@ def test_report_reproduces_simulate_json(tmp_path):
     summary = result.summary()
     assert rep["phases"] == summary["phases"]
     assert rep["diverged"] == summary["diverged"]
+    assert rep["alarms"] == summary["alarms"] and rep["alarms"]  # cd down: a, b, c lose hdv1, cleared at link-up
     assert any(not d["bounded"] for d in rep["phases"][1]["per_av"].values())  # cd down: HDV 1 is lost
     rec = R.read_recording(path)
     assert [g.step for g in rec.graph] == [0] + sorted({f.at for f in sc.faults})
