@@ -344,7 +344,7 @@ def run_scenario(
                 raise RunError(f"run {run_id}: children did not exit after ctl/stop")
             if world.poll() != 0 or not result_file.exists():
                 raise RunError(f"run {run_id}: the world exited with {world.poll()}:\n{world.tail()}")
-            if on_progress is show and sys.stderr.isatty():
+            if progress is True and sys.stderr.isatty():
                 sys.stderr.write("\n")
             result = _assemble(result_file, statuses, scn, params, spawned, external)
             failed = False

@@ -48,8 +48,9 @@ def default_config(listen: Sequence[str] = (), connect: Sequence[str] = (), mode
         "listen": {"endpoints": [_check_endpoint(e, "--listen") for e in listen]},
         "connect": {
             "endpoints": [_check_endpoint(e, "--connect") for e in connect],
-            # open() returns at once; unreachable endpoints are retried in the background, fast
-            "timeout_ms": 0,
+            # measured with 1.10: -1 = open() tries for ~0.5 s, then returns and keeps retrying
+            # unreachable endpoints in the background (0 would give up on them for good)
+            "timeout_ms": -1,
             "exit_on_failure": False,
             "retry": {"period_init_ms": 20, "period_max_ms": 500, "period_increase_factor": 1.5},
         },

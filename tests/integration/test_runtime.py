@@ -1,0 +1,166 @@
+"""The distributed runtime on real processes over Zenoh (loopback, unique ports, bounded timeouts)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from itsobs_mesh.runtime.agent import default_design
+from itsobs_mesh.runtime.launcher import ExtraProcess, RunError, run_scenario
+from itsobs_mesh.scenario import load_scenario
+from itsobs_mesh.simulate import simulate
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+FIG1 = ROOT / "deploy" / "scenarios" / "paper-fig1.toml"
+INJECTOR = Path(__file__).with_name("garbage_injector.py")
+STEPS = 200
+
+
+@pytest.fixture(scope="module")
+def reference():
+    scn = load_scenario(FIG1)
+    design = default_design(scn)
+    return design, simulate(scn, design=design, steps=STEPS)
+
+
+def _assert_same_estimates(res, sim):
+    assert res.estimates.shape == sim.estimates.shape
+    assert np.all(np.isfinite(res.estimates)), "some AV estimate never reached the world"
+    diff = np.abs(res.estimates - sim.estimates)
+    assert diff.max() <= 1e-9, f"max |distributed - simulate| = {diff.max():.3g} at {np.unravel_index(diff.argmax(), diff.shape)}"
+    assert np.array_equal(res.truth, sim.truth)
+
+
+def test_lockstep_run_matches_simulate(reference):
+    design, sim = reference
+    res = run_scenario(FIG1, steps=STEPS, design=design, join_timeout=60, run_timeout=120)
+    _assert_same_estimates(res, sim)
+    s = res.summary
+    assert s["steps"] == STEPS and s["mode"] == "lockstep" and s["completed"]
+    assert s["messages_per_step"] == 4.0 and s["messages_per_step_min"] == 4  # one message per AV per step
+    assert s["deliveries_per_step"] == s["arcs"] == 8  # each message reaches exactly its out-neighbours
+    assert sorted(s["agents_reporting"]) == ["a", "b", "c", "d"]
+    for av, row in s["per_av"].items():
+        assert row["deadline_misses"] == 0 and row["decode_errors"] == 0, (av, row)
+        np.testing.assert_allclose(row["mse_final"], sim.mse[-1, "abcd".index(av)], rtol=1e-9)
+
+
+def test_garbage_on_an_av_key_is_counted_and_ignored(reference):
+    design, sim = reference
+    scn = load_scenario(FIG1)
+    dim = sim.estimates.shape[2]
+    out_nbrs = ["b", "c"]  # AV a's messages reach b and c (links ab, ac)
+    injector = ExtraProcess("injector", (sys.executable, str(INJECTOR), "{run}", "a", ",".join(out_nbrs), str(dim),
+                                         "{connect...}"), token=("tool", "injector"))
+    res = run_scenario(FIG1, steps=STEPS, design=design, extra=[injector], join_timeout=60, run_timeout=120)
+    from garbage_injector import garbage  # noqa: E402  (tests/integration is on sys.path under pytest)
+
+    n_bad = len(garbage("a", dim))
+    per_av = res.summary["per_av"]
+    for av in out_nbrs:
+        assert per_av[av]["decode_errors"] == n_bad, (av, per_av[av])
+    for av in ("a", "d"):  # they do not subscribe to a's key
+        assert per_av[av]["decode_errors"] == 0
+    assert res.summary["world_decode_errors"] == n_bad
+    _assert_same_estimates(res, sim)  # and the run is unharmed
+    assert scn.av_ids == ("a", "b", "c", "d")
+
+
+def _procs_with(tag: str) -> list[tuple[int, str]]:
+    out = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if tag in cmd:
+            out.append((int(pid), cmd))
+    return out
+
+
+def _wait_gone(tag: str, timeout: float) -> list[tuple[int, str]]:
+    deadline = time.monotonic() + timeout
+    left = _procs_with(tag)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)
+        left = _procs_with(tag)
+    return left
+
+
+def _start_launcher(run_id: str, *extra: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.Popen([sys.executable, "-m", "itsobs_mesh.runtime.launcher", str(FIG1), "--run-id", run_id,
+                             "--mode", "realtime", "--steps", "2000", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, start_new_session=True)
+
+
+def _wait_children(run_id: str, count: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if len([p for p in _procs_with(run_id) if "runtime.launcher" not in p[1]]) >= count:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"the launcher's {count} children did not appear: {_procs_with(run_id)}")
+
+
+def _reap(proc: subprocess.Popen, run_id: str) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(5)
+    for pid, _ in _procs_with(run_id):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def test_ctrl_c_of_the_launcher_leaves_no_process_behind():
+    run_id = f"sigint-{os.getpid()}-{time.monotonic_ns()}"
+    proc = _start_launcher(run_id)
+    try:
+        _wait_children(run_id, 5, 30.0)  # world + 4 agents
+        time.sleep(2.0)  # well into the run
+        assert proc.poll() is None
+        os.kill(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130, err.decode(errors="replace")
+        assert b"interrupted" in err
+        left = _wait_gone(run_id, 5.0)
+        assert not left, f"processes left behind: {left}"
+    finally:
+        _reap(proc, run_id)
+
+
+def test_a_crashed_child_stops_the_whole_run():
+    run_id = f"crash-{os.getpid()}-{time.monotonic_ns()}"
+    proc = _start_launcher(run_id)
+    try:
+        _wait_children(run_id, 5, 30.0)
+        time.sleep(1.5)
+        victims = [pid for pid, cmd in _procs_with(run_id) if "runtime.agent" in cmd and "--id c" in cmd]
+        assert len(victims) == 1
+        os.kill(victims[0], signal.SIGKILL)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 1
+        assert b"av-c exited unexpectedly" in err, err.decode(errors="replace")
+        left = _wait_gone(run_id, 5.0)
+        assert not left, f"processes left behind: {left}"
+    finally:
+        _reap(proc, run_id)
+
+
+def test_unknown_external_av_is_a_clear_error():
+    with pytest.raises(ValueError, match="--external: zz not AVs"):
+        run_scenario(FIG1, steps=5, external=["zz"])
+    assert RunError  # exported for callers
