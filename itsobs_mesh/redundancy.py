@@ -336,6 +336,14 @@ class _IG:
                 self._add(self.index[u], self.index[v])
         self._cache: dict[Any, Any] = {}
 
+    def copy(self) -> "_IG":
+        h = object.__new__(_IG)
+        h.directed, h.nodes, h.index, h.n = self.directed, self.nodes, self.index, self.n
+        h.out = [set(x) for x in self.out]
+        h.inn = [set(x) for x in self.inn]
+        h._cache = {}
+        return h
+
     def _add(self, i: int, j: int) -> None:
         self.out[i].add(j)
         self.inn[j].add(i)
@@ -1497,11 +1505,15 @@ def _initial_extension(g: _IG, k: int) -> _Ext:
     return _Ext(g, k, m_out, m_in)
 
 
-def _minimal_extension(g: _IG, k: int, pos: np.ndarray) -> _Ext:
-    """A minimal feasible extension (Frank 1992): its s-degree is the max subpartition deficiency."""
+def _minimal_extension(g: _IG, k: int, pos: np.ndarray, shuffle: int | None = None) -> _Ext:
+    """A minimal feasible extension (Frank 1992): its s-degree is the max subpartition deficiency.
+
+    ``shuffle`` (a seed) randomises the order in which AVs give up s-arcs (another minimal one).
+    """
     ext = _initial_extension(g, k)
     # high-degree AVs first, so that s-arcs stay on the deficient (low-degree, peripheral) side
-    order = sorted(range(g.n), key=lambda v: (-(len(g.out[v]) + len(g.inn[v])), pos[v]))
+    tie = np.zeros(g.n) if shuffle is None else np.random.default_rng(shuffle).random(g.n)
+    order = sorted(range(g.n), key=lambda v: (-(len(g.out[v]) + len(g.inn[v])) + 3 * tie[v], pos[v]))
     ext.minimise(order)
     return ext
 
@@ -1579,6 +1591,46 @@ def _split_off(
     stuck = 0
 
     unchecked = 0
+    pending: list[int] = []  # s-arc ends with no admissible allowed partner
+    everyone = frozenset(range(n))
+
+    def finish(rest_tails: list[int]) -> tuple[int, int]:
+        """Link the pending ends without the admissibility test (verified afterwards)."""
+        if not g.directed:
+            todo = list(pending)
+            while todo:
+                u = todo.pop(0)
+                pair = None
+                for j, v in enumerate(todo):
+                    if cands.ok(u, v):
+                        pair = (u, v)
+                        del todo[j]
+                        break
+                if pair is None:
+                    pair = cands.best([u], everyone - {u})
+                if pair is not None:
+                    g.add(*pair)
+                    added.append(pair)
+        else:
+            tails = list(rest_tails)
+            for v in pending:  # heads without partner
+                pair = None
+                for j, u in enumerate(tails):
+                    if cands.ok(u, v):
+                        pair = (u, v)
+                        del tails[j]
+                        break
+                if pair is None:
+                    pair = cands.best(everyone - {v}, [v])
+                if pair is not None:
+                    g.add(*pair)
+                    added.append(pair)
+            for u in tails:
+                pair = cands.best([u], everyone - {u})
+                if pair is not None:
+                    g.add(*pair)
+                    added.append(pair)
+        return stuck, unchecked
 
     def endgame_ok() -> bool:
         # below k remaining s-arcs the one-flow test would also count X = V; the final min-cut
@@ -1596,7 +1648,7 @@ def _split_off(
             units = sorted((v for v in np.flatnonzero(ext.m_out).tolist() for _ in range(int(ext.m_out[v]))),
                            key=lambda v: pos[v])
             if not units:
-                return stuck, unchecked
+                return finish([])
             u = units[0]
             D = len(units)
             rest = [units[(D // 2 + t) % D] for t in range(D)]
@@ -1627,6 +1679,7 @@ def _split_off(
                 ext.m_out[u] -= 1
                 ext.sync()
                 stuck += 1
+                pending.append(u)
     # directed: balance ρ(s) = δ(s), then split (u -> s, s -> v) into u -> v
     diff = int(ext.m_out.sum() - ext.m_in.sum())
     if diff:
@@ -1641,16 +1694,18 @@ def _split_off(
         tails = sorted((u for u in np.flatnonzero(ext.m_in).tolist() for _ in range(int(ext.m_in[u]))), key=lambda v: pos[v])
         heads = sorted((v for v in np.flatnonzero(ext.m_out).tolist() for _ in range(int(ext.m_out[v]))), key=lambda v: pos[v])
         if not tails or not heads:
-            return stuck + len(tails) + len(heads), unchecked
-        u = tails[0]
-        D = len(heads)
-        rest = [heads[(D // 2 + t) % D] for t in range(D)]
+            pending.extend(heads)
+            return finish(tails)
+        # Mader: for every arc s -> v some arc u -> s splits off admissibly with it
+        v = heads[0]
+        D = len(tails)
+        rest = [tails[(D // 2 + t) % D] for t in range(D)]
         tried = set()
         done = False
-        for v in rest:
-            if v == u or v in tried or not cands.ok(u, v):
+        for u in rest:
+            if v == u or u in tried or not cands.ok(u, v):
                 continue
-            tried.add(v)
+            tried.add(u)
             if len(tried) > max_tries:
                 break
             ext.m_in[u] -= 1
@@ -1672,9 +1727,10 @@ def _split_off(
             ext.m_out[v] += 1
             ext.remove_link(u, v)
         if not done:
-            ext.m_in[u] -= 1
+            ext.m_out[v] -= 1
             ext.sync()
             stuck += 1
+            pending.append(v)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1907,6 +1963,30 @@ def _prune(g: _IG, k: int, cands: _Cands, added: list[tuple[int, int]], nodes: b
     return [e for i, e in enumerate(keep) if i not in dropped]
 
 
+def _augment_attempt(g, kappa, cands, pos, added, methods, rounds, nodes, prune, bound, ext_new, ext_given, use_nx):
+    """One run of splitting-off + repair + node fixes + pruning on ``g`` (modified in place)."""
+    ext = ext_given if ext_given is not None else ext_new
+    if ext is not None and ext.g is not g:
+        ext.g = g
+        ext._build()
+    stuck = 0
+    if not use_nx and ext is not None and int(ext.m_out.sum() + ext.m_in.sum()) > 0:
+        stuck, _unchecked = _split_off(ext, cands, pos, added)
+        methods.append("frank-splitting-off")
+        rounds = 1
+    if stuck:
+        methods.append(f"{stuck} s-arcs linked unchecked")
+    if nodes:
+        rounds += _node_augment(g, kappa, cands, added)
+        methods.append("separator-linking")
+    if prune and len(added) > bound:
+        before = len(added)
+        added = _prune(g, kappa, cands, added, nodes)
+        if len(added) < before:
+            methods.append(f"pruned({before - len(added)})")
+    return g, added, methods, rounds
+
+
 def augment(
     G: nx.Graph,
     kappa: int,
@@ -1917,6 +1997,8 @@ def augment(
     positions: Mapping[Hashable, Any] | None = None,
     seed: int = 0,
     prune: bool = True,
+    retries: int = 3,
+    retry_limit: int = 200,
 ) -> AugmentationResult:
     """Add few links so that G reaches κ-link (``nodes``: κ-node) connectivity, verified.
 
@@ -1930,6 +2012,8 @@ def augment(
     deficiency pairing over the disjoint deficient sets found by truncated min cuts, a pruning
     pass that drops links whose removal keeps the target, and a final min-cut verification.
     The result's ``lower_bound`` is proven (module doc) and independent of the method.
+    When the result is above the bound and n ≤ ``retry_limit``, up to ``retries`` other minimal
+    extensions (seeded orders) are tried and the best result is kept.
     """
     kappa = _check_kappa(kappa)
     _check_graph(G)
@@ -1993,23 +2077,23 @@ def augment(
                 added.append((i, j))
         methods.append(f"networkx-k_edge_augmentation(k={kappa})")
         rounds = 1
-    need_repair = False
-    if not use_nx and int(ext.m_out.sum() + ext.m_in.sum()) > 0:
-        stuck, unchecked = _split_off(ext, cands, pos, added)
-        methods.append("frank-splitting-off")
-        rounds = 1
-        need_repair = stuck > 0  # unchecked endgame splits are caught by the verification below
-    if need_repair:
-        rounds += _link_augment(g, kappa, cands, ([], []), added)
-        methods.append(f"deficiency-pairing({stuck} s-arcs unsplit)")
-    if nodes:
-        rounds += _node_augment(g, kappa, cands, added)
-        methods.append("separator-linking")
-    if prune and len(added) > lb.value:
-        before = len(added)
-        added = _prune(g, kappa, cands, added, nodes)
-        if len(added) < before:
-            methods.append(f"pruned({before - len(added)})")
+    g_in = g.copy()
+    base = list(added)
+    best = None
+    attempts = 1 if use_nx else (retries + 1 if n <= retry_limit else 1)
+    for attempt in range(attempts):
+        gw = g.copy() if attempt < attempts - 1 else g
+        cw = _Cands(gw, candidates, costs, comm_range, positions, seed + attempt) if attempt else cands
+        cw.g = gw
+        cand = _augment_attempt(gw, kappa, cw, pos, list(base), list(methods), rounds, nodes, prune, lb.value,
+                                None if attempt == 0 else _minimal_extension(g_in.copy(), kappa, pos, shuffle=seed + attempt),
+                                ext if attempt == 0 else None, use_nx)
+        key = (len(cand[1]), float(sum(cw.cost(i, j) for i, j in cand[1])))
+        if best is None or key < best[0]:
+            best = (key, cand, cw)
+        if key[0] <= lb.value:
+            break
+    _k, (g, added, methods, rounds), cands = best
     # verification by min cut, from scratch: exact link connectivity (and node connectivity)
     lam = _link_connectivity(g)[0]
     if lam < kappa:
