@@ -232,6 +232,115 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------- augment
+
+
+def _scenario_graph(scenario: Scenario):
+    """The scenario's AV network as written (faults not applied): DiGraph or Graph of AV ids."""
+    import networkx as nx
+
+    g = nx.DiGraph() if scenario.network.directed else nx.Graph()
+    g.add_nodes_from(scenario.av_ids)
+    g.add_edges_from(scenario.network.links)
+    return g
+
+
+def augment_scenario(scenario: Scenario, kappa: int, nodes: bool = False, method: str = "exact",
+                     comm_range: float | None = None, seed: int = 0):
+    """Run the augmentation on a scenario: (AugmentationResult, augmented Scenario, notes)."""
+    from dataclasses import replace
+
+    from itsobs_mesh import redundancy
+
+    g = _scenario_graph(scenario)
+    positions = None
+    if comm_range is not None:
+        missing = [a.id for a in scenario.avs if a.position is None]
+        if missing:
+            raise CliError(f"--range needs a position for every AV; AV {missing[0]!r} in {scenario.source} has none")
+        if not (comm_range > 0 and math.isfinite(comm_range)):
+            raise CliError(f"--range must be a positive distance, got {comm_range}")
+        positions = {a.id: a.position for a in scenario.avs}
+    try:
+        if method == "paper":
+            res = redundancy.paper_algorithm1(g, kappa, seed=seed, comm_range=comm_range, positions=positions)
+        else:
+            res = redundancy.augment(g, kappa, nodes=nodes, comm_range=comm_range, positions=positions, seed=seed)
+    except redundancy.AugmentationInfeasible as exc:
+        raise CliError(f"{scenario.source}: {exc}") from None
+    except ValueError as exc:
+        raise CliError(f"{scenario.source}: {exc}") from None
+    notes: list[str] = []
+    net = scenario.network
+    weights = net.weights
+    if not isinstance(weights, str) and res.added_links:
+        weights = "random"
+        notes.append("the scenario's explicit weight table has no entries for the new links; "
+                     "the augmented scenario uses weights = \"random\" (weight_seed kept)")
+    new = replace(scenario, name=f"{scenario.name}-k{kappa}{'-nodes' if nodes else ''}",
+                  network=replace(net, links=tuple(net.links) + tuple((str(u), str(v)) for u, v in res.added_links),
+                                  weights=weights))
+    return res, new, notes
+
+
+def _add_augment(sub) -> None:
+    p = sub.add_parser("augment", help="add links so the AV network survives κ−1 link (or AV) failures")
+    p.add_argument("scenario")
+    p.add_argument("--kappa", type=int, required=True, help="target: tolerate any κ−1 failures")
+    p.add_argument("--nodes", action="store_true", help="target κ-node connectivity (AV failures) instead of κ-link")
+    p.add_argument("--method", choices=("exact", "paper"), default="exact",
+                   help="exact: verified augmentation with a proven lower bound; paper: Algorithm 1 as printed, audited")
+    p.add_argument("--range", type=float, dest="comm_range", metavar="R",
+                   help="only add links between AVs at most R apart (uses the AV positions)")
+    p.add_argument("--seed", type=int, default=0, help="seed for tie-breaking and Algorithm 1's random choices")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("-o", "--output", metavar="OUT.toml", help="write the augmented scenario here")
+    p.set_defaults(func=_cmd_augment)
+
+
+def _cmd_augment(args) -> int:
+    from itsobs_mesh import redundancy
+    from itsobs_mesh.scenario import parse_scenario, scenario_to_toml
+
+    if args.kappa < 1:
+        raise CliError(f"--kappa must be ≥ 1, got {args.kappa}")
+    if args.nodes and args.method == "paper":
+        raise CliError("--method paper targets κ-link connectivity only (Algorithm 1); drop --nodes")
+    scenario = _scenario(args.scenario)
+    res, new, notes = augment_scenario(scenario, args.kappa, args.nodes, args.method, args.comm_range, args.seed)
+    H = res.apply(_scenario_graph(scenario))
+    sensing = {h: v for h, v in scenario.sensing().items()}
+    hdvs = redundancy.hdv_resilience(H, sensing, args.kappa, nodes=args.nodes) if sensing else ()
+    if args.output:
+        text = scenario_to_toml(new)
+        parse_scenario(text, args.output)  # never write a file we cannot read back
+        Path(args.output).write_text(text)
+    out = res.to_json()
+    out.update({"scenario": scenario.name, "output": args.output, "notes": notes,
+                "hdvs_after": [h.to_json() for h in hdvs]})
+    if args.json:
+        print_json(out)
+        return 0 if res.reached else 1
+    kind = "AV" if args.nodes else "link"
+    print(f"Augment {scenario.name} to κ-{kind} connectivity {args.kappa} ({res.method})")
+    print(f"  added {res.n_added} link(s); lower bound {res.lower_bound}"
+          + (f"; added/bound = {res.ratio:.3f}" if res.ratio is not None else ""))
+    for u, v in res.added_links:
+        print(f"    + {u} {'->' if scenario.network.directed else '--'} {v}")
+    print(f"  κ reached: {res.kappa_reached} ({'target met' if res.reached else 'SHORT of the target'})")
+    if res.audit is not None:
+        for msg in res.audit.shortfalls:
+            print(f"  ! {msg}")
+    for h in hdvs:
+        print(f"  {h.hdv}: sensed by {', '.join(map(str, h.sensing_avs)) or 'nobody'}; tolerates "
+              f"{max(h.tolerated_failures, 0)} {kind} failure(s) {'(ok)' if h.resilient else '(below κ−1)'}")
+    for n in notes:
+        print(f"  note: {n}")
+    if args.output:
+        print(f"  wrote {args.output}")
+    return 0 if res.reached else 1
+
+
 # ---------------------------------------------------------------------- main
 
 
@@ -244,6 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     # one line per command (keep this list in the order of `itsobs-mesh --help`)
     _add_analyze(sub)
     _add_simulate(sub)
+    _add_augment(sub)
     return parser
 
 
