@@ -1,0 +1,474 @@
+"""The recorder process: subscribes to one run over Zenoh and writes its ``.rrd`` (via ``recording.py``).
+
+``python -m itsobs_mesh.runtime.recorder --scenario FILE --run RUN --out FILE.rrd [--connect EP] [--listen EP]``
+
+For the launcher: ``ExtraProcess("recorder", (python, "-m", "itsobs_mesh.runtime.recorder", "--scenario",
+"{scenario}", "--run", "{run}", "--out", FILE, "--listen", "{listen}", "{connect...}"),
+token=("recorder", "recorder"))`` — the run then starts only once the recorder listens, so it misses
+nothing.
+
+What it listens to (``itsobs/<run>/…``; explicit key expressions rather than ``**`` so that the
+world's sensor readings, the bulk of the traffic, are never delivered to it):
+
+* ``world/truth`` — x_k;  ``av/*/msg`` — AV j's message of step k carries x̂_{j,k-1|k-1};
+  ``av/*/final`` — x̂_{j,K|K} after the last step K.  Step k is written once its truth and the
+  estimate of every AV whose liveliness token is present have arrived, or ``--settle`` seconds after
+  its truth arrived (an AV that is paused, or a message lost, does not hold the recording up; an
+  estimate that comes later still is counted as ``late`` and dropped).  Steps are written in order.
+  Per step: MSE and per-HDV error of every AV (``metrics.mse`` / ``metrics.hdv_errors``, the very
+  functions of ``simulate`` and the world's scorekeeping), true and estimated HDV positions.
+* ``ctl/**`` — fault commands: a :class:`codec.Control` whose ``command`` is a fault kind of
+  ``scenario.FAULT_KINDS`` and whose ``args`` are the fields of ``scenario.FaultSpec`` (``at``,
+  ``link`` [u, v], ``direction``, ``av``, ``avs``, ``p``, ``ms``) is applied to the recorder's
+  ``FaultState``: it becomes an event (text ``FaultSpec.describe()``, like ``simulate``), the graph
+  is re-logged, and the observability alarms are re-checked with ``AlarmTracker`` exactly as
+  ``simulate`` does.  A ``Control("event", {step, kind, target, text, level, boundary, data})``
+  is logged as a free event (never a phase boundary unless it says so).  ``stop`` ends recording.
+* ``alive/**`` — liveliness: an AV whose token vanishes without a kill/pause is shown dead in the
+  graph (event ``av-lost``, not a phase boundary); the world's token vanishing ends recording.
+* ``world/progress`` — ``done`` ends recording once the last step is written.
+
+Ending (normal end, ``ctl/stop``, SIGINT/SIGTERM, the world or launcher gone): every pending step
+is written, then :meth:`RunRecording.close` writes the footer.  If the recorder itself is killed,
+``itsobs-mesh recording repair FILE`` restores the file (at most ~0.5 s of data lost).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from itsobs_mesh import metrics
+from itsobs_mesh.alarms import AlarmTracker
+from itsobs_mesh.faults import FaultState
+from itsobs_mesh.network import Network
+from itsobs_mesh.scenario import FAULT_KINDS, FaultSpec, Scenario, load_scenario, scenario_to_dict
+from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime.keys import Keys
+from itsobs_mesh.runtime.recording import RunRecording
+
+log = logging.getLogger("itsobs_mesh.recorder")
+
+TOKEN = ("recorder", "recorder")
+_WARN_KINDS = ("link-down", "kill", "pause", "partition", "loss", "delay")
+
+
+@dataclass
+class Counters:
+    steps_written: int = 0
+    steps_incomplete: int = 0  # written with some live AV's estimate missing
+    late: int = 0  # estimates or truths that arrived after their step was written
+    decode_errors: int = 0
+    events: int = 0
+
+
+def fault_from_control(c: codec.Control, scenario: Scenario) -> FaultSpec:
+    """A fault command as a FaultSpec; ValueError naming the bad field otherwise."""
+    a = dict(c.args)
+    if c.command not in FAULT_KINDS:
+        raise ValueError(f"unknown fault kind {c.command!r}")
+    at = a.get("at", a.get("step"))
+    if isinstance(at, bool) or not isinstance(at, int) or at < 0:
+        raise ValueError(f"{c.command}: 'at' must be a step number, got {at!r}")
+    link = a.get("link")
+    if link is not None:
+        if not (isinstance(link, (list, tuple)) and len(link) == 2 and all(x in scenario.av_ids for x in link)):
+            raise ValueError(f"{c.command}: link {link!r} is not a pair of AVs of {scenario.name}")
+        link = (str(link[0]), str(link[1]))
+    av = a.get("av")
+    if av is not None and av not in scenario.av_ids:
+        raise ValueError(f"{c.command}: unknown AV {av!r}")
+    avs = tuple(a.get("avs") or ())
+    bad = [x for x in avs if x not in scenario.av_ids]
+    if bad:
+        raise ValueError(f"{c.command}: unknown AV(s) {', '.join(map(str, bad))}")
+    direction = a.get("direction", "both")
+    if direction not in ("both", "forward"):
+        raise ValueError(f"{c.command}: direction {direction!r}, expected 'both' or 'forward'")
+    return FaultSpec(at=at, kind=c.command, link=link, direction=direction, av=av, avs=avs,
+                     p=float(a.get("p", 0.0)), ms=float(a.get("ms", 0.0)))
+
+
+def _target(f: FaultSpec) -> str:
+    if f.link is not None:
+        return ("->" if f.direction == "forward" else "<->").join(f.link)
+    return f.av if f.av is not None else ",".join(f.avs)
+
+
+@dataclass
+class _Pending:
+    truth: np.ndarray | None = None
+    truth_at: float | None = None
+    est: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class Recorder:
+    """Assembles the run's messages into steps and feeds a :class:`RunRecording`.
+
+    The ``on_*`` methods take decoded values and are thread-safe (Zenoh calls them from its
+    threads); :meth:`pump` writes every step that is ready and is called from the main loop.
+    """
+
+    def __init__(self, scenario: Scenario, run_id: str, path: str | Path, *, settle_s: float = 0.25,
+                 certificate: dict | None = None, recording: RunRecording | None = None):
+        self.scenario = scenario
+        self.ids = scenario.av_ids
+        self.hdvs = scenario.hdv_ids
+        self.N = len(self.hdvs)
+        model = scenario.motion_model()
+        self.m = model.m
+        self.ix, self.iy = model.position_indices
+        self.settle_s = float(settle_s)
+        self.base = Network.from_scenario(scenario)
+        self.sensing = [(a, h) for h, avs in scenario.sensing().items() for a in avs]
+        self.state = FaultState()
+        self.tracker = AlarmTracker(scenario)
+        self.lost: set[str] = set()  # AVs whose token vanished without a fault saying why
+        self.present: set[str] = set(self.ids)  # optimistic until liveliness says otherwise
+        self.lock = threading.RLock()
+        self.pending: dict[int, _Pending] = {}
+        self.next_step = 1  # the world publishes truth from step 1 (x_0 is never sent)
+        self.counters = Counters()
+        self.rec = recording or RunRecording(path, run_id, self.ids, self.hdvs, dt=scenario.dt)
+        self.rec.log_scenario(scenario_to_dict(scenario), certificate or {})
+        self.rec.log_graph(0, *self._graph(), self.sensing)
+
+    # ----------------------------------------------------------------- inputs (any thread)
+    def on_truth(self, step: int, x: np.ndarray) -> None:
+        with self.lock:
+            if step < self.next_step:
+                self.counters.late += 1
+                return
+            p = self.pending.setdefault(step, _Pending())
+            p.truth, p.truth_at = np.array(x, dtype=float), time.monotonic()
+
+    def on_estimate(self, av: str, step: int, x: np.ndarray) -> None:
+        """``x`` = x̂_{av, step|step} (from the message of step+1, or the final one)."""
+        with self.lock:
+            if step < self.next_step:
+                if step >= 1:
+                    self.counters.late += 1
+                return
+            self.pending.setdefault(step, _Pending()).est[av] = np.array(x, dtype=float)
+
+    def on_alive(self, av: str, alive: bool) -> None:
+        with self.lock:
+            if alive:
+                self.present.add(av)
+                if av in self.lost:
+                    self.lost.discard(av)
+                    self._event(self._current_step(), "av-back", av, f"AV {av} is back (liveliness)", "INFO", boundary=False)
+                    self._log_graph(self._current_step())
+            else:
+                self.present.discard(av)
+                if av not in self.state.dead and av not in self.state.paused and av not in self.lost:
+                    self.lost.add(av)
+                    self._event(self._current_step(), "av-lost", av, f"AV {av} lost (liveliness token gone)", "WARN", boundary=False)
+                    self._log_graph(self._current_step())
+
+    def on_fault(self, f: FaultSpec) -> None:
+        with self.lock:
+            self.state = self.state.apply(f, self.base)
+            self._event(f.at, f.kind, _target(f), f.describe(), "WARN" if f.kind in _WARN_KINDS else "INFO")
+            if f.kind not in ("loss", "delay"):  # the rule of simulate: only topology changes re-check
+                raised, cleared = self.tracker.update(f.at, self.state.network(self.base))
+                for a in raised:
+                    self._event(f.at, "alarm", a.hdv, f"alarm: {a.describe()}", "WARN", data={"hdv": a.hdv, "avs": list(a.avs)})
+                for a in cleared:
+                    self._event(f.at, "alarm-cleared", a.hdv, f"alarm cleared: {a.describe()}", "INFO",
+                                data={"hdv": a.hdv, "avs": list(a.avs)})
+            self._log_graph(f.at)
+
+    def on_event(self, args: dict[str, Any]) -> None:
+        step = args.get("step")
+        kind = args.get("kind")
+        if isinstance(step, bool) or not isinstance(step, int) or not isinstance(kind, str) or not kind:
+            raise ValueError(f"event needs an integer 'step' and a 'kind', got {args!r}")
+        with self.lock:
+            self._event(step, kind, str(args.get("target", "")), str(args.get("text", "")), str(args.get("level", "INFO")),
+                        boundary=bool(args.get("boundary", False)), data=args.get("data") or {})
+
+    # ----------------------------------------------------------------- output
+    def _current_step(self) -> int:
+        return max(self.next_step - 1, 0)
+
+    def _event(self, step: int, kind: str, target: str, text: str, level: str, *, boundary: bool | None = None,
+               data: dict | None = None) -> None:
+        self.rec.log_event(step, kind, target, text, level, boundary=boundary, data=data)
+        self.counters.events += 1
+
+    def _graph(self) -> tuple[dict[str, str], dict[tuple[str, str], str]]:
+        nodes = {a: ("dead" if a in self.state.dead or a in self.lost else "paused" if a in self.state.paused else "alive")
+                 for a in self.ids}
+        arcs = {arc: ("down" if self.state.arc_blocked(arc) else "up") for arc in self.base.arcs}
+        return nodes, arcs
+
+    def _log_graph(self, step: int) -> None:
+        self.rec.log_graph(step, *self._graph(), self.sensing)
+
+    def _expected(self) -> set[str]:
+        return {a for a in self.ids if a in self.present and a not in self.state.dead and a not in self.lost}
+
+    def _write(self, k: int, p: _Pending) -> None:
+        truth = p.truth
+        N, m = self.N, self.m
+        t = truth.reshape(N, m)
+        mse, err, est = {}, {}, {}
+        for a in self.ids:
+            x = p.est.get(a)
+            if x is None or x.shape != truth.shape:
+                continue
+            mse[a] = metrics.mse(x, truth)
+            err[a] = dict(zip(self.hdvs, map(float, metrics.hdv_errors(x, truth, N))))
+            e = x.reshape(N, m)
+            est[a] = {h: (e[j, self.ix], e[j, self.iy]) for j, h in enumerate(self.hdvs)}
+        if not self._expected() <= set(mse):
+            self.counters.steps_incomplete += 1
+        self.rec.log_step(k, mse=mse, error=err, truth={h: (t[j, self.ix], t[j, self.iy]) for j, h in enumerate(self.hdvs)},
+                          estimates=est)
+        self.counters.steps_written += 1
+
+    def pump(self, *, final: bool = False) -> int:
+        """Write every step that is ready (all of them if ``final``); returns how many were written."""
+        wrote = 0
+        now = time.monotonic()
+        with self.lock:
+            while True:
+                k = self.next_step
+                p = self.pending.get(k)
+                if p is None or p.truth is None:
+                    if final and self.pending and max(self.pending) > k:
+                        self.next_step += 1  # a step whose truth never came: skip it
+                        self.pending.pop(k, None)
+                        continue
+                    break
+                complete = self._expected() <= set(p.est)
+                if not (complete or final or now - p.truth_at >= self.settle_s):
+                    break
+                self._write(k, self.pending.pop(k))
+                self.next_step += 1
+                wrote += 1
+        return wrote
+
+    def close(self) -> None:
+        with self.lock:
+            self.pump(final=True)
+        self.rec.close()
+
+
+# =============================================================================== the Zenoh side
+
+
+class RecorderProcess:
+    """Zenoh subscriptions and life cycle around a :class:`Recorder`.
+
+    Zenoh callbacks only append ``(what, key, payload)`` to a deque and return: a subscriber that
+    blocks makes Zenoh's default congestion control drop the publishers' messages to it (measured:
+    ~8 % of the AV messages were lost while the callbacks waited for the writer's lock).  The main
+    thread decodes, assembles and writes.
+    """
+
+    def __init__(self, scenario: Scenario, keys: Keys, out: str | Path, *, settle_s: float = 0.25,
+                 launcher: str | None = None, end_wait_s: float = 2.0):
+        self.scenario = scenario
+        self.keys = keys
+        self.out = Path(out)
+        self.settle_s = settle_s
+        self.launcher = launcher
+        self.end_wait_s = end_wait_s
+        self.dim = scenario.motion_model().m * len(scenario.hdvs)
+        self.stop = threading.Event()
+        self.wake = threading.Event()
+        self.inbox: deque[tuple[str, str, Any]] = deque()
+        self.reason = ""
+        self.recorder: Recorder | None = None
+        self.steps_total: int | None = None
+        self.world_seen = False
+        self.done = False
+
+    # Zenoh threads: enqueue only ----------------------------------------------
+    def _enqueue(self, what: str):
+        def cb(sample) -> None:
+            self.inbox.append((what, str(sample.key_expr), sample.payload.to_bytes()))
+            self.wake.set()
+        return cb
+
+    def _on_alive_cb(self, role: str, ident: str, alive: bool) -> None:
+        self.inbox.append(("alive", role, (ident, alive)))
+        if role in ("world", "launcher") and not alive:
+            self.wake.set()
+
+    # main thread ----------------------------------------------------------------
+    def _bad(self, key: str, reason: str) -> None:
+        self.recorder.counters.decode_errors += 1
+        log.warning("recorder: dropped message on %s: %s", key, reason)
+
+    def _dispatch(self, what: str, key: str, payload: Any) -> None:
+        rec = self.recorder
+        if what == "alive":
+            ident, alive = payload
+            self._on_alive(key, ident, alive)
+            return
+        try:
+            if what == "truth":
+                t = codec.decode_truth(payload, dim=self.dim)
+                rec.on_truth(t.step, t.x)
+            elif what in ("msg", "final"):
+                av = self.keys.av_of(key, what)
+                if av not in self.scenario.av_ids:
+                    return self._bad(key, "not the key of a scenario AV")
+                m = codec.decode_av_message(payload, sender=av, dim=self.dim)
+                if m.step >= 1:
+                    rec.on_estimate(av, m.step - 1, m.estimate)
+            elif what == "progress":
+                p = codec.decode_progress(payload)
+                self.steps_total = p.steps
+                self.done = self.done or p.done
+            elif what == "ctl":
+                c = codec.decode_control(payload)
+                if c.command == "stop":
+                    self.reason = self.reason or "ctl/stop"
+                    self.stop.set()
+                elif c.command == "event":
+                    rec.on_event(dict(c.args))
+                elif c.command in FAULT_KINDS:
+                    rec.on_fault(fault_from_control(c, self.scenario))
+        except (codec.CodecError, ValueError) as exc:
+            self._bad(key, str(exc))
+
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        if role == "av" and ident in self.scenario.av_ids:
+            if not self.done:  # AVs leaving after the run are not events
+                self.recorder.on_alive(ident, alive)
+        elif role == "world":
+            if alive:
+                self.world_seen = True
+            elif self.world_seen:
+                self.reason = self.reason or "the world's liveliness token went away"
+                self.stop.set()
+        elif role == "launcher" and ident == self.launcher and not alive:
+            self.reason = self.reason or "the launcher's liveliness token went away"
+            self.stop.set()
+
+    def _drain(self) -> None:
+        while self.inbox:
+            self._dispatch(*self.inbox.popleft())
+
+    def _certificate(self, session) -> dict:
+        """The spectral radius the agents report (their design's certificate), if they answer quickly."""
+        try:
+            for reply in session.get(self.keys.all_status, timeout=1.0):
+                try:
+                    st = json.loads(reply.ok.payload.to_bytes())
+                except Exception:
+                    continue
+                if isinstance(st, dict) and st.get("certificate") is not None:
+                    return {"spectral_radius": st["certificate"], "source": f"status of AV {st.get('av')}"}
+        except Exception as exc:
+            log.debug("recorder: status query failed: %s", exc)
+        return {}
+
+    def run(self, session) -> int:
+        from itsobs_mesh.runtime.session import Liveliness
+
+        keys = self.keys
+        self.recorder = Recorder(self.scenario, keys.run, self.out, settle_s=self.settle_s)
+        subs = [
+            session.declare_subscriber(keys.truth, self._enqueue("truth")),
+            session.declare_subscriber(keys.all_msgs, self._enqueue("msg")),
+            session.declare_subscriber(keys.all_finals, self._enqueue("final")),
+            session.declare_subscriber(keys.all_ctl, self._enqueue("ctl")),
+            session.declare_subscriber(keys.progress, self._enqueue("progress")),
+        ]
+        live = Liveliness(session, keys, self._on_alive_cb)
+        token = session.liveliness().declare_token(keys.alive(*TOKEN))
+        cert_asked = False
+        done_at: float | None = None
+        try:
+            while not self.stop.is_set():
+                self.wake.wait(0.05)
+                self.wake.clear()
+                self._drain()
+                self.recorder.pump()
+                if not cert_asked and live.present("av") >= set(self.scenario.av_ids):
+                    cert_asked = True
+                    cert = self._certificate(session)
+                    if cert:
+                        self.recorder.rec.log_scenario(scenario_to_dict(self.scenario), cert)
+                if self.done:
+                    done_at = done_at or time.monotonic()
+                    finished = self.steps_total is not None and self.recorder.next_step > self.steps_total
+                    if finished or time.monotonic() - done_at > self.end_wait_s:
+                        self.reason = "the run is done"
+                        break
+        finally:
+            token.undeclare()
+            live.close()
+            for s in subs:
+                s.undeclare()
+            self._drain()
+            self.recorder.close()
+        c = self.recorder.counters
+        log.info("recorder: %s; %d steps written (%d incomplete), %d late, %d dropped, %d events -> %s",
+                 self.reason, c.steps_written, c.steps_incomplete, c.late, c.decode_errors, c.events, self.out)
+        return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="itsobs-mesh recorder", description="Record one run of the mesh into an .rrd file.")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--run", "--run-id", dest="run", default=None, help="run id (default: the scenario's name)")
+    p.add_argument("--out", required=True, metavar="FILE.rrd")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--settle", type=float, default=0.25,
+                   help="seconds to wait for a step's missing estimates before writing it without them")
+    p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import zenoh
+
+    from itsobs_mesh.runtime.agent import install_signal_handlers, setup_logging
+    from itsobs_mesh.runtime.session import SessionConfigError, make_config, open_session
+
+    args = build_parser().parse_args(argv)
+    setup_logging()
+    zenoh.init_log_from_env_or("warn")
+    try:
+        scenario = load_scenario(args.scenario)
+        if not args.settle > 0:
+            raise ValueError(f"--settle {args.settle}: expected a positive number of seconds")
+        proc = RecorderProcess(scenario, Keys(args.run or scenario.name), args.out, settle_s=args.settle,
+                               launcher=args.launcher)
+        conf = make_config(args.listen, args.connect, args.zenoh_config)
+    except (ValueError, OSError) as exc:
+        print(f"itsobs-mesh recorder: error: {exc}", file=sys.stderr)
+        return 2
+    install_signal_handlers(proc.stop)
+    try:
+        session = open_session(conf)
+    except SessionConfigError as exc:
+        print(f"itsobs-mesh recorder: error: {exc}", file=sys.stderr)
+        return 1
+    try:
+        return proc.run(session)
+    finally:
+        session.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
