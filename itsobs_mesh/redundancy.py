@@ -2033,10 +2033,17 @@ def augment(
             if ins or outs:
                 X, d, w = (ins or outs)[0]
                 X = frozenset(x for x in X if x < n)
-                kind = "entering" if ins else "leaving"
+                entering = bool(ins)
+                if n - len(X) < len(X):  # name the smaller side: links entering X leave V \ X
+                    X, entering = frozenset(range(n)) - X, not entering
+                if not g.directed:
+                    how = "connect"
+                else:
+                    how = "enter" if entering else "leave"
                 raise AugmentationInfeasible(
                     f"κ-link target {kappa} unreachable under the candidate restriction: even with every "
-                    f"allowed link added, only {kappa - d} links are {kind} AV set {_names(full, X)}"
+                    f"allowed link added, only {kappa - d} link(s) {how} AV set {_names(full, X)}"
+                    + (" to the rest" if not g.directed else "")
                 )
             if _min_degree(full) < kappa:
                 v = min(range(n), key=lambda i: min(len(full.out[i]), len(full.inn[i])))
