@@ -341,6 +341,87 @@ def _cmd_augment(args) -> int:
     return 0 if res.reached else 1
 
 
+# ---------------------------------------------------------------------- recordings (view, report, recording)
+
+
+def _recording_module():
+    from itsobs_mesh.runtime import recording
+
+    return recording
+
+
+def _add_view(sub) -> None:
+    p = sub.add_parser("view", help="open a recording (.rrd) in the Rerun viewer")
+    p.add_argument("file", metavar="FILE.rrd")
+    p.set_defaults(func=_cmd_view)
+
+
+def _cmd_view(args) -> int:
+    rec = _recording_module()
+    try:
+        return rec.view(args.file)
+    except rec.RecordingError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _add_report(sub) -> None:
+    p = sub.add_parser("report", help="per-AV, per-phase MSE table from a recording alone")
+    p.add_argument("file", metavar="FILE.rrd")
+    p.add_argument("--png", metavar="DIR", help="also write paper-style plots (mse.png, error-<hdv>.png) here")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_report)
+
+
+def _cmd_report(args) -> int:
+    rec = _recording_module()
+    try:
+        rep = rec.report(args.file)
+        written = rec.render_png(args.file, args.png) if args.png else []
+    except rec.RecordingError as exc:
+        raise CliError(str(exc)) from None
+    if args.json:
+        out = rep.to_json()
+        if args.png:
+            out["png"] = [str(p) for p in written]
+        print_json(out)
+        return 0
+    print(rep.table())
+    for p in written:
+        print(f"  wrote {p}")
+    return 0
+
+
+def _add_recording(sub) -> None:
+    p = sub.add_parser("recording", help="maintain recordings: repair (after a killed recorder), verify")
+    rsub = p.add_subparsers(dest="recording_command", required=True, metavar="ACTION")
+    r = rsub.add_parser("repair", help="rewrite FILE as a valid, footed .rrd (e.g. after the recorder was killed)")
+    r.add_argument("file", metavar="FILE.rrd")
+    r.set_defaults(func=_cmd_recording_repair)
+    v = rsub.add_parser("verify", help="check FILE with `rerun rrd verify` (footer included)")
+    v.add_argument("file", metavar="FILE.rrd")
+    v.set_defaults(func=_cmd_recording_verify)
+
+
+def _cmd_recording_repair(args) -> int:
+    rec = _recording_module()
+    try:
+        res = rec.repair(args.file)
+    except rec.RecordingError as exc:
+        raise CliError(str(exc)) from None
+    print(f"{res.path}: {res.message}")
+    return 0
+
+
+def _cmd_recording_verify(args) -> int:
+    rec = _recording_module()
+    try:
+        ok, msg = rec.verify(args.file)
+    except rec.RecordingError as exc:
+        raise CliError(str(exc)) from None
+    print(f"{args.file}: {'valid' if ok else 'NOT valid (run `itsobs-mesh recording repair`)'}: {msg}")
+    return 0 if ok else 1
+
+
 # ---------------------------------------------------------------------- main
 
 
@@ -354,6 +435,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_analyze(sub)
     _add_simulate(sub)
     _add_augment(sub)
+    _add_view(sub)
+    _add_report(sub)
+    _add_recording(sub)
     return parser
 
 

@@ -305,3 +305,24 @@ def test_view_runs_the_viewer_with_analytics_off(recorded, tmp_path, monkeypatch
     assert log.read_text().split() == ["1", str(recorded[0])]
     with pytest.raises(R.RecordingError, match="no such recording"):
         R.view(tmp_path / "missing.rrd")
+
+
+def test_cli_report_repair_verify(recorded, tmp_path, capsys):
+    import json
+    import shutil
+
+    from itsobs_mesh.cli import main
+
+    assert main(["report", str(recorded[0]), "--json", "--png", str(tmp_path / "png")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [p["start_step"] for p in out["phases"]] == [1, FAULT_BC, FAULT_B] and len(out["png"]) == 3
+    broken = tmp_path / "broken.rrd"
+    shutil.copy(recorded[0], broken)
+    with open(broken, "r+b") as f:  # cut the footer (and a bit more) off, as a killed writer would leave it
+        f.truncate(broken.stat().st_size - 200)
+    capsys.readouterr()
+    assert main(["recording", "verify", str(broken)]) == 1
+    assert main(["recording", "repair", str(broken)]) == 0
+    assert main(["recording", "verify", str(broken)]) == 0
+    assert main(["report", str(tmp_path / "missing.rrd")]) == 2
+    assert "no such recording" in capsys.readouterr().err
