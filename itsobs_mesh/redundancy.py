@@ -1218,13 +1218,21 @@ class _Cands:
 # --------------------------------------------------------------------------------------------
 
 
-def audit(G_before: nx.Graph, G_after: nx.Graph, kappa: int, exact_node_limit: int = 200) -> AuditReport:
-    """Measure what an augmentation reached, from scratch, and say where it falls short of κ."""
+def audit(
+    G_before: nx.Graph, G_after: nx.Graph, kappa: int, exact_node_limit: int = 200, check_nodes: bool = True
+) -> AuditReport:
+    """Measure what an augmentation reached, from scratch, and say where it falls short of κ.
+
+    The κ-node test costs O(κ n) flows on the split graph; ``check_nodes=False`` skips it
+    (``reached_node`` is then False and ``node_connectivity_after`` None, with a shortfall saying so).
+    """
     kappa = _check_kappa(kappa)
     gb, ga = _IG(G_before), _IG(G_after)
     lam_b = _link_connectivity(gb)[0]
     lam_a, pair = _link_connectivity(ga)
-    reached_node = _is_k_node(ga, kappa)
+    reached_node = _is_k_node(ga, kappa) if check_nodes else False
+    if not check_nodes:
+        exact_node_limit = -1
     kap_a = _node_connectivity(ga)[0] if ga.n <= exact_node_limit else None
     contains = set(G_before.nodes()) <= set(G_after.nodes()) and all(G_after.has_edge(u, v) for u, v in G_before.edges())
     sc = _strongly_connected(ga)
@@ -1241,7 +1249,9 @@ def audit(G_before: nx.Graph, G_after: nx.Graph, kappa: int, exact_node_limit: i
         shortfalls.append(msg)
         if not sc:
             shortfalls.append("the augmented network is not even strongly connected")
-    if not reached_node:
+    if not check_nodes:
+        shortfalls.append("κ-node connectivity not checked (check_nodes=False)")
+    elif not reached_node:
         if kap_a is not None:
             shortfalls.append(f"node connectivity {kap_a} < κ = {kappa}: fewer than κ AV failures can disconnect it")
         else:
@@ -1271,6 +1281,7 @@ def paper_algorithm1(
     candidates: Iterable[Link] | None = None,
     comm_range: float | None = None,
     positions: Mapping[Hashable, Any] | None = None,
+    audit_nodes: bool = True,
 ) -> AugmentationResult:
     """Algorithm 1 of the paper as printed, followed by an audit of what it reached.
 
@@ -1340,7 +1351,7 @@ def paper_algorithm1(
     links = tuple((g.nodes[i], g.nodes[j]) for i, j in added)
     H = G.copy()
     H.add_edges_from(links)
-    rep = audit(G, H, kappa)
+    rep = audit(G, H, kappa, check_nodes=audit_nodes)
     g0 = _IG(G)
     lb = _bound(g0, kappa, _minimal_extension(g0, kappa, _dfs_positions(g0)))
     return AugmentationResult(
@@ -1474,28 +1485,59 @@ class _Ext:
                     self.m_in[x] -= slack
                     self.sync()
 
+    def _tight_through(self, x: int, in_side: bool, avoid: int | None) -> tuple[int, frozenset[int]]:
+        """Min over proper X ∋ x (X ∌ ``avoid``) of ρ(X) (in_side) or δ(X) in G + s, and the
+        maximal such X."""
+        n = self.n
+        big = self.big()
+        if in_side:
+            src = {n: big} if avoid is None else {n: big, avoid: big}
+            val, R = self.flow(src, {x: big}, residual=True)
+            reach = set(int(v) for v in _reach(R, n + 1))  # maximal sink side: not reachable
+        else:
+            snk = {n: big} if avoid is None else {n: big, avoid: big}
+            val, R = self.flow({x: big}, snk, residual=True)
+            reach = set(int(v) for v in _reach(R.T.tocsr(), n + 2))
+        return val, frozenset(v for v in range(n) if v not in reach)
+
     def tight_sets(self, in_side: bool) -> list[frozenset[int]] | None:
-        """Maximal tight sets through each AV holding s-arcs (None if some is not tight/proper)."""
+        """Maximal tight sets through each AV holding s-arcs (None if some is not tight/proper).
+
+        When the s-degree is small the cut {V} can hide the proper tight set; then X is forced to
+        avoid another AV (the other s-arc holders, then far AVs) until a proper tight set shows.
+        """
         n, k = self.n, self.k
         m = self.m_out if in_side else self.m_in
+        holders = np.flatnonzero(m).tolist()
         sets: dict[frozenset[int], None] = {}
         covered: set[int] = set()
-        for x in np.flatnonzero(m).tolist():
+        for x in holders:
             if x in covered:
                 continue
-            if in_side:
-                val, R = self.flow({n: self.big()}, {x: self.big()}, residual=True)
-                # maximal sink side: AVs the source cannot reach in the residual graph
-                reach = set(int(v) for v in _reach(R, n + 1))
-            else:
-                val, R = self.flow({x: self.big()}, {n: self.big()}, residual=True)
-                reach = set(int(v) for v in _reach(R.T.tocsr(), n + 2))
-            X = frozenset(v for v in range(n) if v not in reach)
+            val, X = self._tight_through(x, in_side, None)
+            if val == k and len(X) == n:
+                others = [t for t in holders if t != x] + [t for t in range(n) if m[t] == 0][:8]
+                for t in others[:16]:
+                    val, X = self._tight_through(x, in_side, t)
+                    if val == k and 0 < len(X) < n:
+                        break
             if val != k or not X or len(X) == n:
                 return None
             sets[X] = None
             covered |= X
         return list(sets)
+
+    def make_minimal(self) -> None:
+        """Exact minimality when the s-degree is at most k+1 (where one-flow tests see X = V)."""
+        for arr in ((self.m_out,) if not self.g.directed else (self.m_out, self.m_in)):
+            for x in np.flatnonzero(arr).tolist():
+                while arr[x] > 0 and int(arr.sum()) <= self.k + 1:
+                    arr[x] -= 1
+                    self.sync()
+                    if self.deficient(stop_at_first=True):
+                        arr[x] += 1
+                        self.sync()
+                        break
 
 
 def _initial_extension(g: _IG, k: int) -> _Ext:
@@ -1515,6 +1557,8 @@ def _minimal_extension(g: _IG, k: int, pos: np.ndarray, shuffle: int | None = No
     tie = np.zeros(g.n) if shuffle is None else np.random.default_rng(shuffle).random(g.n)
     order = sorted(range(g.n), key=lambda v: (-(len(g.out[v]) + len(g.inn[v])) + 3 * tie[v], pos[v]))
     ext.minimise(order)
+    if int(ext.m_out.sum()) <= k + 1 or int(ext.m_in.sum()) <= k + 1:
+        ext.make_minimal()
     return ext
 
 
