@@ -2,9 +2,8 @@
 
 ``python -m itsobs_mesh.runtime.recorder --scenario FILE --run RUN --out FILE.rrd [--connect EP] [--listen EP]``
 
-For the launcher: ``ExtraProcess("recorder", (python, "-m", "itsobs_mesh.runtime.recorder", "--scenario",
-"{scenario}", "--run", "{run}", "--out", FILE, "--listen", "{listen}", "{connect...}"),
-token=("recorder", "recorder"))`` — the run then starts only once the recorder listens, so it misses
+For the launcher: ``run_scenario(..., extra=[launcher_extra(FILE)])`` (an ``ExtraProcess`` with the
+token ``alive/recorder/recorder``) — the run then starts only once the recorder listens, so it misses
 nothing.
 
 What it listens to (``itsobs/<run>/…``; explicit key expressions rather than ``**`` so that the
@@ -12,9 +11,11 @@ world's sensor readings, the bulk of the traffic, are never delivered to it):
 
 * ``world/truth`` — x_k;  ``av/*/msg`` — AV j's message of step k carries x̂_{j,k-1|k-1};
   ``av/*/final`` — x̂_{j,K|K} after the last step K.  Step k is written once its truth and the
-  estimate of every AV whose liveliness token is present have arrived, or ``--settle`` seconds after
-  its truth arrived (an AV that is paused, or a message lost, does not hold the recording up; an
-  estimate that comes later still is counted as ``late`` and dropped).  Steps are written in order.
+  estimate of every AV whose liveliness token is present have arrived — or, when one is missing
+  (a paused AV, a lost message), once ``--settle`` seconds have passed *and* the world has published
+  two more steps (in lockstep the world only does so after every live AV sent that estimate), or
+  after 8 × ``--settle`` whatever happens.  An estimate that comes later still is counted as
+  ``late`` and dropped.  Steps are written in order.
   Per step: MSE and per-HDV error of every AV (``metrics.mse`` / ``metrics.hdv_errors``, the very
   functions of ``simulate`` and the world's scorekeeping), true and estimated HDV positions.
 * ``ctl/**`` — fault commands: a :class:`codec.Control` whose ``command`` is a fault kind of
@@ -30,7 +31,8 @@ world's sensor readings, the bulk of the traffic, are never delivered to it):
 
 Ending (normal end, ``ctl/stop``, SIGINT/SIGTERM, the world or launcher gone): every pending step
 is written, then :meth:`RunRecording.close` writes the footer.  If the recorder itself is killed,
-``itsobs-mesh recording repair FILE`` restores the file (at most ~0.5 s of data lost).
+``itsobs-mesh recording repair FILE`` restores the file; what is lost is the writer's last ~0.5 s
+(``RunRecording``'s flush interval) plus any step still waiting for a missing estimate.
 """
 
 from __future__ import annotations
@@ -120,7 +122,7 @@ class Recorder:
     threads); :meth:`pump` writes every step that is ready and is called from the main loop.
     """
 
-    def __init__(self, scenario: Scenario, run_id: str, path: str | Path, *, settle_s: float = 0.25,
+    def __init__(self, scenario: Scenario, run_id: str, path: str | Path, *, settle_s: float = 0.5,
                  certificate: dict | None = None, recording: RunRecording | None = None):
         self.scenario = scenario
         self.ids = scenario.av_ids
@@ -139,6 +141,7 @@ class Recorder:
         self.lock = threading.RLock()
         self.pending: dict[int, _Pending] = {}
         self.next_step = 1  # the world publishes truth from step 1 (x_0 is never sent)
+        self.newest_truth = 0
         self.counters = Counters()
         self.rec = recording or RunRecording(path, run_id, self.ids, self.hdvs, dt=scenario.dt)
         self.rec.log_scenario(scenario_to_dict(scenario), certificate or {})
@@ -152,6 +155,7 @@ class Recorder:
                 return
             p = self.pending.setdefault(step, _Pending())
             p.truth, p.truth_at = np.array(x, dtype=float), time.monotonic()
+            self.newest_truth = max(self.newest_truth, step)
 
     def on_estimate(self, av: str, step: int, x: np.ndarray) -> None:
         """``x`` = x̂_{av, step|step} (from the message of step+1, or the final one)."""
@@ -254,7 +258,12 @@ class Recorder:
                         continue
                     break
                 complete = self._expected() <= set(p.est)
-                if not (complete or final or now - p.truth_at >= self.settle_s):
+                waited = now - p.truth_at
+                # give up on a missing estimate only when the run has moved on (the world published
+                # two more steps: in lockstep that means every live AV had sent it) or much later:
+                # a machine that stalls as a whole must not make the recorder drop data
+                moved_on = self.newest_truth >= k + 2 and waited >= self.settle_s
+                if not (complete or final or moved_on or waited >= 8 * self.settle_s):
                     break
                 self._write(k, self.pending.pop(k))
                 self.next_step += 1
@@ -279,7 +288,7 @@ class RecorderProcess:
     thread decodes, assembles and writes.
     """
 
-    def __init__(self, scenario: Scenario, keys: Keys, out: str | Path, *, settle_s: float = 0.25,
+    def __init__(self, scenario: Scenario, keys: Keys, out: str | Path, *, settle_s: float = 0.5,
                  launcher: str | None = None, end_wait_s: float = 2.0):
         self.scenario = scenario
         self.keys = keys
@@ -425,6 +434,24 @@ class RecorderProcess:
         return 0
 
 
+def launcher_extra(out: str | Path, *, settle_s: float = 0.5):
+    """The recorder as a launcher ``ExtraProcess``: ``run_scenario(..., extra=[launcher_extra("run.rrd")])``.
+
+    The run starts only once the recorder's liveliness token is present (it then misses nothing).
+    """
+    from itsobs_mesh.runtime.launcher import ExtraProcess
+
+    out = Path(out).resolve()
+    if "{" in str(out) or "}" in str(out):
+        raise ValueError(f"--record {out}: braces are not allowed in the path (the launcher formats its arguments)")
+    return ExtraProcess(
+        "recorder",
+        ("{python}", "-m", "itsobs_mesh.runtime.recorder", "--scenario", "{scenario}", "--run", "{run}",
+         "--out", str(out), "--settle", str(settle_s), "--listen", "{listen}", "{connect...}"),
+        token=TOKEN,
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="itsobs-mesh recorder", description="Record one run of the mesh into an .rrd file.")
     p.add_argument("--scenario", required=True)
@@ -433,7 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", metavar="FILE")
-    p.add_argument("--settle", type=float, default=0.25,
+    p.add_argument("--settle", type=float, default=0.5,
                    help="seconds to wait for a step's missing estimates before writing it without them")
     p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)
     return p

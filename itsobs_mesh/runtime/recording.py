@@ -266,7 +266,12 @@ class RunRecording:
             recording_id=self.run_id,
             batcher_config=rr.ChunkBatcherConfig(flush_tick=self.flush_interval_s, flush_num_bytes=1 << 20),
         )
-        self._rec.save(str(self.path), default_blueprint=default_blueprint(trail_steps), write_footer=False)
+        if self.path.is_dir():
+            raise RecordingError(f"{self.path}: is a directory, not a recording file")
+        try:
+            self._rec.save(str(self.path), default_blueprint=default_blueprint(trail_steps), write_footer=False)
+        except RuntimeError as e:  # the bindings' I/O errors
+            raise RecordingError(f"{self.path}: cannot be written: {e}") from e
         self._rec.send_recording_name(f"itsobs-mesh run {self.run_id}")
         self._log_static()
         self._stop = threading.Event()

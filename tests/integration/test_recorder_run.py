@@ -10,6 +10,7 @@ import pytest
 
 from itsobs_mesh.runtime import recording as R
 from itsobs_mesh.runtime.launcher import ExtraProcess, run_scenario
+from itsobs_mesh.runtime.recorder import launcher_extra
 
 pytestmark = pytest.mark.integration
 
@@ -41,12 +42,7 @@ ANNOUNCER = textwrap.dedent(
 
 def test_recorder_process_records_the_run(tmp_path):
     out = tmp_path / "run.rrd"
-    recorder = ExtraProcess(
-        "recorder",
-        ("{python}", "-m", "itsobs_mesh.runtime.recorder", "--scenario", "{scenario}", "--run", "{run}",
-         "--out", str(out), "--listen", "{listen}", "{connect...}"),
-        token=("recorder", "recorder"),
-    )
+    recorder = launcher_extra(out)
     script = tmp_path / "announcer.py"  # a file: the launcher str.format()s every argv item
     script.write_text(ANNOUNCER)
     announcer = ExtraProcess("announcer", ("{python}", str(script), "{run}", "{connect}"))

@@ -87,17 +87,20 @@ def test_missing_estimate_waits_for_settle_then_writes_without_it(tmp_path):
         rec.on_estimate(a, 1, x * 2)
     assert rec.pump() == 0  # the last AV is alive and has not reported step 1 yet
     time.sleep(0.25)
+    assert rec.pump() == 0  # settle time is over, but the run has not moved on (a stalled machine?)
+    rec.on_truth(2, x)
+    rec.on_truth(3, x)  # two more steps published: the missing estimate is not coming
     assert rec.pump() == 1 and rec.counters.steps_incomplete == 1
     rec.on_estimate(sc.av_ids[-1], 1, x)  # too late now
     assert rec.counters.late == 1
     rec.on_alive(sc.av_ids[-1], False)  # gone: step 2 no longer waits for it
-    rec.on_truth(2, x)
     for a in sc.av_ids[:-1]:
         rec.on_estimate(a, 2, x)
-    assert rec.pump() == 1
-    rec.close()
+    assert rec.pump() == 1  # step 2 complete without the lost AV; step 3 has no estimates yet
+    rec.close()  # the end writes what is left (step 3, with no estimate at all)
     got = R.read_recording(tmp_path / "s.rrd")
     assert got.mse[sc.av_ids[0]].values.tolist() == [1.0, 0.0]
+    assert got.truth.steps.tolist() == [1, 2, 3]
     assert len(got.mse[sc.av_ids[-1]]) == 0
     assert [e.kind for e in got.events] == ["av-lost"] and not got.events[0].boundary
     assert got.graph[-1].nodes[sc.av_ids[-1]] == "dead"
