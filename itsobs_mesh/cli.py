@@ -333,7 +333,9 @@ def _cmd_augment(args) -> int:
             print(f"  ! {msg}")
     for h in hdvs:
         print(f"  {h.hdv}: sensed by {', '.join(map(str, h.sensing_avs)) or 'nobody'}; tolerates "
-              f"{max(h.tolerated_failures, 0)} {kind} failure(s) {'(ok)' if h.resilient else '(below κ−1)'}")
+              f"{max(h.tolerated_failures, 0)} {kind} failure(s) {'(ok)' if h.resilient else '(below κ−1)'}"
+              + (f" — needs ≥ {args.kappa} sensing AVs, links cannot fix that"
+                 if args.nodes and len(h.sensing_avs) < args.kappa else ""))
     for n in notes:
         print(f"  note: {n}")
     if args.output:

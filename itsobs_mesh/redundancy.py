@@ -21,10 +21,22 @@ disjoint non-empty proper subsets of the AVs, every augmentation reaching λ ≥
 Σ_i max(0, κ − ρ(X_i)) arcs entering them (ρ = in-degree of the set) and Σ_i max(0, κ − δ(X_i))
 arcs leaving them; in an undirected network one new link serves at most two sets, so the bound
 is ⌈Σ_i max(0, κ − d(X_i)) / 2⌉, and at least (#components − 1).  Frank (1992) proved that the
-maximum over subpartitions is the optimum for directed graphs (all κ) and, for undirected
-graphs, for κ ≥ 2; Eswaran–Tarjan is the case κ = 1 for digraphs.  We do not claim to find the
-maximising subpartition: we find one from minimum cuts (closest to each deficient AV) and
-report the bound it proves, with the sets as the certificate.
+maximum over subpartitions is the optimum for directed graphs (all κ; Eswaran–Tarjan is κ = 1)
+and for undirected graphs with κ ≥ 2.  The certificate we report is elementary: a subpartition
+whose deficiencies we recompute from the graph.  We get it from a minimal *extension* (a new
+node s joined to the AVs, with as few s-links as keep every proper AV set at ≥ κ): its maximal
+tight sets are disjoint and their deficiencies sum to d(s), which by Frank's theorem is the
+maximum; if that check fails we fall back to closest minimum cuts packed disjointly.
+
+Augmentation (``augment``): Frank's method — the minimal extension, then splitting off pairs of
+s-links into AV links, each split checked admissible by one or two max flows (Lovász's theorem
+for undirected κ ≥ 2, Mader's for digraphs guarantee a partner exists in multigraphs).  Our
+networks are simple graphs with optional candidate restrictions, so a split can be blocked; the
+leftover ends are linked directly, and whatever the result, the final graph is verified by exact
+min-cut computation (with a repair loop) before it is returned.  networkx's own
+``k_edge_augmentation`` is used where it is optimal: undirected κ = 1 (also weighted / with
+candidates) and undirected κ = 2 without restrictions (its docs: κ = 2 with ``avail`` is only a
+2-approximation, κ ≥ 3 a randomized heuristic without guarantee; it has no directed version).
 """
 
 from __future__ import annotations
@@ -896,7 +908,8 @@ def hdv_resilience(
                     reach = set(int(x) for x in _reach(R, 2 * n))
                     cut = tuple(sorted((g.nodes[i] for i in range(n) if i in reach and i + n not in reach), key=str))
         if best is None:  # every AV senses the HDV: only the failures themselves can hide it
-            tol = (len(S) - 1) if nodes else n  # links can't hide an HDV from its own sensor
+            # nobody depends on a link: any number of link failures is tolerated
+            tol = (len(S) - 1) if nodes else G.number_of_edges()
             out.append(HdvResilience(str(hdv), sens, nodes, kappa, tol, tol >= kappa - 1, None, ()))
             continue
         tol = best - 1
@@ -2051,10 +2064,11 @@ def augment(
     ``AugmentationInfeasible`` naming the deficient AV set when even adding every candidate
     cannot reach the target.
 
-    Method: networkx's optimal ``k_edge_augmentation`` for undirected κ = 1 and unrestricted
-    unweighted κ = 2; Eswaran–Tarjan for directed strong connectivity; then rounds of
-    deficiency pairing over the disjoint deficient sets found by truncated min cuts, a pruning
-    pass that drops links whose removal keeps the target, and a final min-cut verification.
+    Method (module doc): networkx's optimal ``k_edge_augmentation`` for undirected κ = 1 and
+    unrestricted unweighted κ = 2; otherwise Frank's minimal extension + splitting-off with
+    flow-checked admissibility.  Then (``nodes``) links across AV separators found by Even's
+    test, a pruning pass dropping links whose removal keeps the target, and a final exact
+    min-cut verification with a repair loop (rounds of deficiency pairing).
     The result's ``lower_bound`` is proven (module doc) and independent of the method.
     When the result is above the bound and n ≤ ``retry_limit``, up to ``retries`` other minimal
     extensions (seeded orders) are tried and the best result is kept.
