@@ -81,6 +81,7 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pyarrow as pa  # noqa: E402
+import pyarrow.compute  # noqa: E402,F401  (pa.compute)
 import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
@@ -798,7 +799,7 @@ def read_recording(path: str | Path) -> Recording:
         raise RecordingError(f"{path}: cannot be read as a Rerun 0.41 recording: {e}") from e
 
     static: dict[str, dict[str, Any]] = {}
-    temporal: dict[str, list[dict[str, Any]]] = {}
+    pieces: dict[str, list[tuple[np.ndarray, np.ndarray, dict[str, pa.Array], list]]] = {}
     for ch in chunks:
         ent = ch.entity_path.lstrip("/")
         rb = ch.to_record_batch()
@@ -810,51 +811,74 @@ def read_recording(path: str | Path) -> Recording:
                 if v is not None:
                     d[n] = v
             continue
-        cols = {n: rb.column(n) for n in names}
-        steps = _as_int(cols["step"]) if "step" in cols else None
-        if steps is None:
+        if "step" not in names:
             continue
-        times = _as_int(cols["sim_time"]) / 1e9 if "sim_time" in cols else steps.astype(float)
-        rows = temporal.setdefault(ent, [])
-        comp = [n for n in names if n not in ("step", "sim_time", "log_time")]
+        cols = {n: rb.column(n) for n in names if n not in ("step", "sim_time", "log_time")}
+        steps = _as_int(rb.column("step"))
+        times = _as_int(rb.column("sim_time")) / 1e9 if "sim_time" in names else steps.astype(float)
         # row ids are TUIDs (big-endian time + counter): their byte order is the order of logging
-        rowids = rb.column("rerun.controls.RowId").to_pylist() if "rerun.controls.RowId" in rb.schema.names else [b""] * rb.num_rows
-        for i in range(rb.num_rows):
-            row = {"step": int(steps[i]), "sim_time": float(times[i]), "_row": rowids[i]}
-            for n in comp:
-                row[n] = _cell(cols[n], i)
-            rows.append(row)
+        rowids = rb.column("rerun.controls.RowId").to_pylist() if ent in ("events", "graph") else []
+        pieces.setdefault(ent, []).append((steps, times, cols, rowids))
 
     meta = json.loads(_first(static.get("scenario", {}).get("meta_json")) or "null")
     if not meta:
         raise RecordingError(f"{path}: not an itsobs-mesh recording (no scenario/meta_json)")
     av_ids, hdv_ids = tuple(meta["av_ids"]), tuple(meta["hdv_ids"])
+    N = len(hdv_ids)
     scen = static.get("scenario", {})
     scenario = json.loads(_first(scen["scenario_json"])) if scen.get("scenario_json") else None
     certificate = json.loads(_first(scen["certificate_json"])) if scen.get("certificate_json") else None
 
-    def series(ent: str, comp: str = "Scalars:scalars") -> Series:
-        rows = [r for r in temporal.get(ent, []) if r.get(comp) is not None]
-        rows.sort(key=lambda r: r["step"])
-        return Series(
-            np.asarray([r["step"] for r in rows], dtype=np.int64),
-            np.asarray([r["sim_time"] for r in rows], dtype=float),
-            np.asarray([_first(r[comp]) for r in rows], dtype=float),
-        )
+    def column(ent: str, comp: str, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(steps, sim_time, values (rows, width)) of the rows where ``comp`` holds ``width`` values."""
+        st, tm, vals = [], [], []
+        for steps, times, cols, _ in pieces.get(ent, []):
+            col = cols.get(comp)
+            if col is None:
+                continue
+            lens = pa.compute.list_value_length(col).fill_null(0).to_numpy(zero_copy_only=False)
+            keep = lens == width
+            flat = pa.compute.list_flatten(col)
+            if pa.types.is_fixed_size_list(flat.type):
+                flat = pa.compute.list_flatten(flat)
+            v = np.asarray(flat.to_numpy(zero_copy_only=False), dtype=float)
+            per_item = v.size // int(lens.sum()) if lens.sum() else 1  # 1 for scalars, 2 for (x, y) points
+            starts = np.concatenate([[0], np.cumsum(lens)])[:-1] * per_item
+            idx = starts[keep][:, None] + np.arange(width * per_item)[None, :]
+            st.append(steps[keep])
+            tm.append(times[keep])
+            vals.append(v[idx] if idx.size else np.zeros((0, width * per_item)))
+        if not st:
+            return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, width))
+        steps, times, values = np.concatenate(st), np.concatenate(tm), np.concatenate(vals)
+        order = np.argsort(steps, kind="stable")
+        return steps[order], times[order], values[order]
+
+    def series(ent: str) -> Series:
+        s, t, v = column(ent, "Scalars:scalars", 1)
+        return Series(s, t, v[:, 0] if v.size else np.zeros(0))
 
     def points(ent: str) -> PointSeries:
-        rows = [r for r in temporal.get(ent, []) if r.get("Points2D:positions") is not None]
-        rows.sort(key=lambda r: r["step"])
-        pos = np.asarray([r["Points2D:positions"] for r in rows], dtype=float).reshape(len(rows), len(hdv_ids), 2)
-        return PointSeries(np.asarray([r["step"] for r in rows], dtype=np.int64), pos)
+        s, _, v = column(ent, "Points2D:positions", N)
+        return PointSeries(s, v.reshape(len(s), N, 2))
+
+    def rows(ent: str) -> list[dict[str, Any]]:
+        out = []
+        for steps, times, cols, rowids in pieces.get(ent, []):
+            py = {n: c.to_pylist() for n, c in cols.items()}
+            for i in range(len(steps)):
+                out.append({"step": int(steps[i]), "sim_time": float(times[i]), "_row": rowids[i],
+                            **{n: v[i] for n, v in py.items()}})
+        out.sort(key=lambda r: (r["step"], r["_row"]))
+        return out
 
     mse = {a: series(f"mse/{a}") for a in av_ids}
-    error = {(a, h): series(f"error/{a}/{h}") for a in av_ids for h in hdv_ids if f"error/{a}/{h}" in temporal}
-    truth = points("world/truth") if "world/truth" in temporal else None
-    estimates = {a: points(f"world/estimate/{a}") for a in av_ids if f"world/estimate/{a}" in temporal}
+    error = {(a, h): series(f"error/{a}/{h}") for a in av_ids for h in hdv_ids if f"error/{a}/{h}" in pieces}
+    truth = points("world/truth") if "world/truth" in pieces else None
+    estimates = {a: points(f"world/estimate/{a}") for a in av_ids if f"world/estimate/{a}" in pieces}
 
     graph = []
-    for r in sorted(temporal.get("graph", []), key=lambda r: r["step"]):
+    for r in rows("graph"):
         if r.get("node_state") is None:
             continue
         nodes = dict(zip(r["node_id"], r["node_state"]))
@@ -863,7 +887,7 @@ def read_recording(path: str | Path) -> Recording:
         graph.append(GraphState(r["step"], nodes, arcs, sense))
 
     events = []
-    for r in sorted(temporal.get("events", []), key=lambda r: (r["step"], r["_row"])):
+    for r in rows("events"):
         if r.get("kind") is None:
             continue
         events.append(
