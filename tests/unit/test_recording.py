@@ -131,6 +131,20 @@ def test_default_blueprint_has_the_four_views(recorded):
                      "/events": "TextLog", "/scenario": "TextDocument"}
 
 
+def test_each_av_has_a_stable_colour_and_name(recorded):
+    import rerun as rr
+
+    styles = {}
+    for ch in rr.chunk.RrdReader(recorded[0]).stream():
+        rb = ch.to_record_batch()
+        if ch.is_static and ch.entity_path.startswith("/mse/"):
+            colour = rb.column("SeriesLines:colors").to_pylist()[-1][0]
+            styles[ch.entity_path[5:]] = (colour, rb.column("SeriesLines:names").to_pylist()[-1][0])
+    rgba = {a: (int.from_bytes(bytes(R.av_colour(i)) + b"\xff", "big"), f"AV {a}") for i, a in enumerate(AVS)}
+    assert styles == rgba
+    assert len({c for c, _ in styles.values()}) == len(AVS)
+
+
 def test_closed_file_verifies(recorded):
     ok, msg = R.verify(recorded[0])
     assert ok, msg
@@ -157,7 +171,7 @@ def test_report_reproduces_simulate_json(tmp_path):
     from itsobs_mesh.simulate import simulate
 
     root = Path(__file__).resolve().parents[2]
-    sc = load_scenario(root / "deploy/scenarios/cd-failure.toml")
+    sc = load_scenario(root / "deploy/scenarios/cd-failure.toml").with_steps(1600)  # cd down 800, up 1400
     result = simulate(sc)
     path = R.record_simulation(result, tmp_path / "cd.rrd")
     rep = R.report(path).to_json()
