@@ -34,7 +34,11 @@ Robustness and bounded memory
   SDK keeps ~266 B of manifest per chunk in memory until the end (unbounded on a long run); without
   it, ~7 B.  :meth:`RunRecording.close` then rewrites the file with ``rerun rrd optimize`` (which
   adds the footer and compacts chunks, e.g. 120 MB → 18 MB on 100k small chunks) and replaces it
-  atomically, so a normally closed file passes ``rerun rrd verify``.
+  atomically, so a normally closed file passes ``rerun rrd verify``.  Its cost grows with the
+  number of chunks: ~0.6 s for 6000 fast lockstep steps of 16 AVs × 6 HDVs, ~24 s for 12000 steps
+  written 10 at a time (a 10-minute realtime run at 20 steps/s); measured with
+  ``benchmarks/bench_recording.py`` on 2 loaded cores.  A file never closed (process killed) stays
+  readable by the viewer and :func:`read_recording`.
 * Per-step data (MSE, errors, positions) is buffered in Python and sent with ``send_columns`` every
   ``flush_interval_s`` (default 0.5 s wall clock, also from a background thread so a stalled run
   still flushes) or every ``max_buffer_steps`` steps, whichever comes first.  ``send_columns`` data
