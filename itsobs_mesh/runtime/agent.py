@@ -44,15 +44,18 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from itsobs_mesh.faults import FaultState
 from itsobs_mesh.observer import Measurement, ObserverParams, observer_step
-from itsobs_mesh.scenario import Scenario, load_scenario
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.keys import Keys, check_id
 from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
+
+if TYPE_CHECKING:  # imported lazily: an agent started by the launcher never loads scipy/networkx
+    from itsobs_mesh.faults import FaultState
+    from itsobs_mesh.scenario import Scenario
 
 log = logging.getLogger("itsobs_mesh.agent")
 
@@ -61,7 +64,33 @@ REALTIME_AHEAD = 50  # in realtime a slow agent may lag the others by this many 
 STALE_KEEP = 4  # realtime: how many finished steps' late messages are recognised as "late"
 
 
-def default_design(scenario: Scenario):
+@dataclass(frozen=True)
+class AgentSetup:
+    """What an agent needs of its scenario: the launcher pickles one for all its agents, so they
+    skip parsing the scenario and designing gains (and never import scipy or networkx)."""
+
+    name: str
+    av_ids: tuple[str, ...]
+    dt: float
+    seed: int
+    params: ObserverParams = field(repr=False)
+
+    @classmethod
+    def from_scenario(cls, scenario: "Scenario", params: ObserverParams) -> "AgentSetup":
+        return cls(scenario.name, scenario.av_ids, scenario.dt, scenario.seed, params)
+
+
+def load_setup(path: str | Path) -> AgentSetup:
+    with open(path, "rb") as f:
+        setup = pickle.load(f)  # written by our own launcher into a 0700 temp dir
+    from itsobs_mesh.runtime import agent as canonical  # this file may run as __main__
+
+    if not isinstance(setup, canonical.AgentSetup):
+        raise ValueError(f"{path}: not an agent setup written by the launcher")
+    return setup
+
+
+def default_design(scenario: "Scenario"):
     """The design ``simulate`` uses when none is given (name resolved at run time: design.py evolves)."""
     from itsobs_mesh import design as d
 
@@ -72,15 +101,8 @@ def default_design(scenario: Scenario):
     raise RuntimeError("itsobs_mesh.design provides no default design function")
 
 
-def load_params(scenario: Scenario, params_file: str | Path | None = None,
-                design_file: str | Path | None = None) -> ObserverParams:
-    """Observer parameters: a launcher-written pickle (private temp file), a ``--design`` file, or the default."""
-    if params_file is not None:
-        with open(params_file, "rb") as f:
-            params = pickle.load(f)  # written by our own launcher into a 0700 temp dir
-        if not isinstance(params, ObserverParams) or params.av_ids != scenario.av_ids:
-            raise ValueError(f"{params_file}: not observer parameters of scenario {scenario.name!r}")
-        return params
+def load_params(scenario: "Scenario", design_file: str | Path | None = None) -> ObserverParams:
+    """Observer parameters from a ``--design`` file, or of the default design (as ``simulate``)."""
     if design_file is not None:
         from itsobs_mesh import design as d
 
@@ -113,25 +135,26 @@ class _Inbox:
 
 
 class Agent:
-    def __init__(self, scenario: Scenario, me: str, keys: Keys, params: ObserverParams,
-                 stall_timeout: float = 10.0, launcher: str | None = None):
-        self.scenario = scenario
+    def __init__(self, setup: AgentSetup, me: str, keys: Keys, stall_timeout: float = 10.0,
+                 launcher: str | None = None):
+        self.setup = setup
         self.me = check_id(me)
-        if me not in scenario.av_ids:
-            raise ValueError(f"--id {me!r}: not an AV of scenario {scenario.name!r} "
-                             f"(AVs: {', '.join(scenario.av_ids)})")
+        if me not in setup.av_ids:
+            raise ValueError(f"--id {me!r}: not an AV of scenario {setup.name!r} "
+                             f"(AVs: {', '.join(setup.av_ids)})")
+        params = setup.params
         self.keys = keys
         self.params = params
-        self.i = scenario.av_ids.index(me)
-        self.ids = scenario.av_ids
+        self.i = setup.av_ids.index(me)
+        self.ids = setup.av_ids
         self.in_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[self.i, j])
         self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
         self.dim = params.dim
         self.stall_timeout = stall_timeout
         self.launcher = launcher
-        self.deadline_ms_nominal = scenario.dt * 1000.0
-        self.fault_seed = scenario.seed
-        self.faults = FaultState()
+        self.deadline_ms_nominal = setup.dt * 1000.0
+        self.fault_seed = setup.seed
+        self.faults: FaultState | None = None  # None = nominal: every heard message is used
         self.counters = Counters()
         self.inbox = _Inbox()
         self.stop = threading.Event()
@@ -148,7 +171,7 @@ class Agent:
         self._lock = threading.Lock()  # counters and status fields read by the queryable
 
     # ----------------------------------------------------------------- hooks for faults (issue 6)
-    def set_faults(self, state: FaultState, seed: int | None = None) -> None:
+    def set_faults(self, state: "FaultState | None", seed: int | None = None) -> None:
         with self.inbox.cond:
             self.faults = state
             if seed is not None:
@@ -354,7 +377,7 @@ class Agent:
                     else:
                         n_gone += 1
                     continue
-                if not faults.delivered((j, self.me), step, seed, self.deadline_ms_nominal):
+                if faults is not None and not faults.delivered((j, self.me), step, seed, self.deadline_ms_nominal):
                     n_undelivered += 1
                     continue
                 jj = self.ids.index(j)
@@ -396,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def add_agent_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", required=True, help="scenario TOML file")
+    p.add_argument("--scenario", help="scenario TOML file")
     p.add_argument("--id", required=True, dest="av_id", help="this AV's id in the scenario")
     p.add_argument("--run", "--run-id", dest="run", default=None,
                    help="run id whose keys to join (default: the scenario's name)")
@@ -405,8 +428,10 @@ def add_agent_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on, repeatable (default: none)")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config replacing the loopback defaults")
-    p.add_argument("--design", metavar="FILE", help="observer design file (default: the default design)")
-    p.add_argument("--params", metavar="FILE", help=argparse.SUPPRESS)  # launcher's private hand-over
+    p.add_argument("--design", metavar="FILE",
+                   help="observer design file from `itsobs-mesh design -o` (default: compute the default design, "
+                        "which can take minutes for large scenarios; use the same design as the rest of the run)")
+    p.add_argument("--setup", metavar="FILE", help=argparse.SUPPRESS)  # launcher's private hand-over
     p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)  # exit when this launcher's token goes
     p.add_argument("--stall-timeout", type=float, default=10.0,
                    help="lockstep: seconds to wait for a live but silent neighbour before going on without it")
@@ -441,10 +466,17 @@ def run_agent(args: argparse.Namespace) -> int:
     zenoh.init_log_from_env_or("warn")
     prog = f"agent {args.av_id}"
     try:
-        scenario = load_scenario(args.scenario)
-        keys = Keys(args.run or scenario.name)
-        params = load_params(scenario, args.params, args.design)
-        agent = Agent(scenario, args.av_id, keys, params, args.stall_timeout, args.launcher)
+        if args.setup:
+            setup = load_setup(args.setup)
+        elif args.scenario:
+            from itsobs_mesh.scenario import load_scenario
+
+            scenario = load_scenario(args.scenario)
+            setup = AgentSetup.from_scenario(scenario, load_params(scenario, args.design))
+        else:
+            raise ValueError("--scenario FILE is required")
+        keys = Keys(args.run or setup.name)
+        agent = Agent(setup, args.av_id, keys, args.stall_timeout, args.launcher)
         conf = make_config(args.listen, args.connect, args.zenoh_config)
     except (ValueError, OSError) as exc:
         print(f"itsobs-mesh {prog}: error: {exc}", file=sys.stderr)

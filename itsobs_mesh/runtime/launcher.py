@@ -43,7 +43,7 @@ import numpy as np
 
 from itsobs_mesh.scenario import Scenario, load_scenario
 from itsobs_mesh.runtime import codec
-from itsobs_mesh.runtime.agent import load_params, setup_logging
+from itsobs_mesh.runtime.agent import AgentSetup, load_params, setup_logging
 from itsobs_mesh.runtime.keys import Keys, new_run_id
 from itsobs_mesh.runtime.session import Liveliness, free_ports, make_config, open_session
 
@@ -219,13 +219,13 @@ def run_scenario(
     zenoh.init_log_from_env_or("warn")
     workdir = Path(tempfile.mkdtemp(prefix=f"itsobs-{run_id}-"))
     os.chmod(workdir, 0o700)
-    params_file = workdir / "params.pkl"
+    setup_file = workdir / "agent-setup.pkl"
     if design is None or hasattr(design, "params"):
         params = design.params(scn) if design is not None else load_params(scn)
     else:
         params = load_params(scn, design_file=design)
-    with open(params_file, "wb") as f:
-        pickle.dump(params, f)
+    with open(setup_file, "wb") as f:
+        pickle.dump(AgentSetup.from_scenario(scn, params), f)
     result_file = workdir / "world.json"
     launcher_id = f"l{os.getpid()}"
 
@@ -266,6 +266,7 @@ def run_scenario(
     scn_n = len(scn.av_ids)
     latest: dict[str, codec.Progress | None] = {"p": None}
     failed = True
+    interrupted = False
     session = open_session(conf)
     try:
         def on_progress_sample(sample) -> None:
@@ -288,8 +289,8 @@ def run_scenario(
                 wargs += ["--seed", str(seed)]
             children.spawn("world", wargs)
             for i, a in enumerate(spawned, start=2):
-                children.spawn(f"av-{a}", [*_module_argv("agent"), "--scenario", str(path), "--id", a,
-                                           "--params", str(params_file), "--stall-timeout", str(stall_timeout),
+                children.spawn(f"av-{a}", [*_module_argv("agent"), "--setup", str(setup_file), "--id", a,
+                                           "--stall-timeout", str(stall_timeout),
                                            "--join-timeout", str(join_timeout + 30.0), *common, *net_args(i)])
             for i, e in enumerate(extra, start=2 + len(spawned)):
                 na = net_args(i)
@@ -349,6 +350,9 @@ def run_scenario(
             result = _assemble(result_file, statuses, scn, params, spawned, external)
             failed = False
             return result
+        except KeyboardInterrupt:
+            interrupted = True
+            raise
         finally:
             if failed:
                 try:
@@ -363,7 +367,7 @@ def run_scenario(
             children.shutdown(grace=3.0 if failed else 5.0)
         finally:
             session.close()
-            if not keep_logs and not failed:
+            if not keep_logs and (interrupted or not failed):
                 shutil.rmtree(workdir, ignore_errors=True)
             elif failed:
                 print(f"itsobs-mesh run: logs of run {run_id} kept in {workdir}", file=sys.stderr)

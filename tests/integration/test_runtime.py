@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -154,6 +156,9 @@ def test_a_crashed_child_stops_the_whole_run():
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 1
         assert b"av-c exited unexpectedly" in err, err.decode(errors="replace")
+        kept = re.search(rb"logs of run \S+ kept in (\S+)", err)
+        assert kept, "a crashed run keeps its logs and says where"
+        shutil.rmtree(kept.group(1).decode(), ignore_errors=True)
         left = _wait_gone(run_id, 5.0)
         assert not left, f"processes left behind: {left}"
     finally:
