@@ -424,6 +424,76 @@ def _cmd_recording_verify(args) -> int:
     return 0 if ok else 1
 
 
+# ---------------------------------------------------------------------- runtime (run, agent, status)
+# Arguments are declared here (so building the parser never imports Zenoh); the commands call
+# itsobs_mesh.runtime.launcher / agent, imported lazily.
+
+
+def _add_run(sub) -> None:
+    p = sub.add_parser("run", help="run a scenario as a distributed system: a world process and one Zenoh process per AV")
+    p.add_argument("scenario")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: as fast as possible, step k+1 once every live AV published step k; "
+                        "realtime: the world ticks every dt")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--run-id", help="run id prefixing every Zenoh key (default: unique)")
+    p.add_argument("--design", help="a design file written by `itsobs-mesh design -o` (default: the default design)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config for every process (replaces the loopback mesh)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint every process connects to instead of the loopback mesh (e.g. a router), repeatable")
+    p.add_argument("--external", default="", metavar="IDS",
+                   help="comma-separated AV ids not spawned here; start them by hand with `itsobs-mesh agent`")
+    p.add_argument("--join-timeout", type=float, default=60.0, help="seconds for every process to join")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args) -> int:
+    from itsobs_mesh.runtime.launcher import run_command
+
+    return run_command(args)
+
+
+def _add_agent(sub) -> None:
+    p = sub.add_parser("agent", help="run one AV as its own Zenoh process (joins a run started elsewhere)")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--id", required=True, dest="av_id", help="this AV's id in the scenario")
+    p.add_argument("--run", "--run-id", dest="run", help="run id to join (the launcher prints it)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="tcp/HOST:PORT of a process of the run or of a router, repeatable")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--design", help="the run's design file (default: compute the default design)")
+    p.add_argument("--stall-timeout", type=float, default=10.0,
+                   help="lockstep: seconds to wait for a live but silent neighbour")
+    p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for the world's first reading")
+    p.set_defaults(func=_cmd_agent, setup=None, launcher=None)
+
+
+def _cmd_agent(args) -> int:
+    from itsobs_mesh.runtime.agent import run_agent
+
+    return run_agent(args)
+
+
+def _add_status(sub) -> None:
+    p = sub.add_parser("status", help="query every live agent of a run and print a table")
+    p.add_argument("--run", "--run-id", dest="run", required=True)
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="tcp/HOST:PORT of any process of the run (or a router), repeatable")
+    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--timeout", type=float, default=3.0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_status)
+
+
+def _cmd_status(args) -> int:
+    from itsobs_mesh.runtime.launcher import run_status
+
+    return run_status(args)
+
+
 # ---------------------------------------------------------------------- main
 
 
@@ -436,6 +506,9 @@ def build_parser() -> argparse.ArgumentParser:
     # one line per command (keep this list in the order of `itsobs-mesh --help`)
     _add_analyze(sub)
     _add_simulate(sub)
+    _add_run(sub)
+    _add_agent(sub)
+    _add_status(sub)
     _add_augment(sub)
     _add_view(sub)
     _add_report(sub)
