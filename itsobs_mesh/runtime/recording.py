@@ -673,7 +673,8 @@ def repair(path: str | Path, *, timeout: float = 600.0) -> RepairResult:
     Runs ``rerun rrd optimize`` into a temporary file next to it (retrying with
     ``--continue-on-error`` when the tail was cut mid-message), checks the result with
     ``rerun rrd verify`` and atomically replaces the original.  On failure the original is untouched.
-    Also used by :meth:`RunRecording.close` to write the footer.
+    Also used by :meth:`RunRecording.close` to write the footer.  Do not repair a file whose writer
+    is still running: the writer would go on writing into the replaced (unlinked) file.
     """
     path = Path(path)
     if not path.is_file():
