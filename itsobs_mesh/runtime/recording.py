@@ -1194,7 +1194,7 @@ def record_simulation(result: Any, path: str | Path, *, run_id: str | None = Non
     text is ``FaultSpec.describe()`` (so ``report`` reproduces ``simulate --json``'s phases).
     """
     from itsobs_mesh.faults import FaultState
-    from itsobs_mesh.network import Network, link_arcs
+    from itsobs_mesh.network import Network
     from itsobs_mesh.scenario import scenario_to_dict
 
     sc = result.scenario
