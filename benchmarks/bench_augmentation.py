@@ -8,8 +8,10 @@ Graph families (AV ids are strings):
   er-d    directed G(n, p = 3/n)
 
 For each instance it prints whether the target was reached (verified from scratch), links added,
-the proven lower bound, their ratio and the time; then the same for Algorithm 1 as printed
-(reached-κ rate measured by its audit, and links added).  Targets (issue 4): exact method reaches
+the proven lower bound, their ratio and the time; for n ≤ 30 also the true optimum for simple
+graphs from ``optimal_augmentation`` (an ILP with cut generation), since there the multigraph
+lower bound can be unreachable (a low-degree AV cannot get two links to the same neighbour);
+then the same for Algorithm 1 as printed (reached-κ rate measured by its audit, links added).  Targets (issue 4): exact method reaches
 κ on 100 %, mean added/bound ≤ 1.1, n = 1000 κ = 3 under 30 s.
 
     python benchmarks/bench_augmentation.py            # n = 10..1000, κ = 1..4 (several minutes)
@@ -89,6 +91,7 @@ def main() -> int:
     ap.add_argument("--families", nargs="*", default=list(FAMILIES))
     ap.add_argument("--no-paper", action="store_true", help="skip Algorithm 1")
     ap.add_argument("--nx", action="store_true", help="compare networkx k_edge_augmentation (road-u, n=200, κ=3)")
+    ap.add_argument("--ilp-max-n", type=int, default=30, help="compute the ILP optimum up to this n")
     args = ap.parse_args()
     sizes = args.sizes or ([10, 30, 100, 300] if args.quick else [10, 30, 100, 300, 1000])
 
@@ -99,7 +102,7 @@ def main() -> int:
 
     rows = []
     print(f"{'family':7s} {'n':>5s} {'κ':>2s} | {'exact: reached':>14s} {'added':>7s} {'bound':>7s} "
-          f"{'ratio':>6s} {'max':>6s} {'time s':>7s} | {'paper: reached':>14s} {'added':>7s}")
+          f"{'ratio':>6s} {'max':>6s} {'time s':>7s} {'opt':>6s} | {'paper: reached':>14s} {'added':>7s}")
     for fam in args.families:
         for n in sizes:
             for k in args.kappas:
@@ -113,7 +116,13 @@ def main() -> int:
                     dt = time.perf_counter() - t0
                     H = res.apply(G)
                     ok = R.is_k_link_connected(H, k)  # independent re-check from scratch
-                    ex.append((ok, res.n_added, res.lower_bound, dt))
+                    opt = None
+                    if n <= args.ilp_max_n:
+                        try:
+                            opt = R.optimal_augmentation(G, k).n_added
+                        except (ValueError, RuntimeError):
+                            opt = None
+                    ex.append((ok, res.n_added, res.lower_bound, dt, opt))
                     if not args.no_paper:
                         p = R.paper_algorithm1(G, k, seed=seed, audit_nodes=False)
                         pa.append((p.audit.reached_link, p.n_added))
@@ -121,17 +130,25 @@ def main() -> int:
                 rs = [ratio(e[1], e[2]) for e in ex]
                 row = dict(fam=fam, n=n, k=k, reached=reached, added=statistics.mean(e[1] for e in ex),
                            lb=statistics.mean(e[2] for e in ex), ratio=statistics.mean(rs), max=max(rs),
-                           time=statistics.mean(e[3] for e in ex), ratios=rs, times=[e[3] for e in ex])
+                           time=statistics.mean(e[3] for e in ex), ratios=rs, times=[e[3] for e in ex],
+                           opt=[(e[1], e[4]) for e in ex if e[4] is not None])
                 if pa:
                     row.update(p_reached=100.0 * sum(x[0] for x in pa) / len(pa), p_added=statistics.mean(x[1] for x in pa))
                 rows.append(row)
                 ptxt = f"{row['p_reached']:13.0f}% {row['p_added']:7.1f}" if pa else f"{'—':>14s} {'—':>7s}"
+                otxt = f"{statistics.mean(o for _, o in row['opt']):6.1f}" if row["opt"] else f"{'—':>6s}"
                 print(f"{fam:7s} {n:5d} {k:2d} | {reached:13.0f}% {row['added']:7.1f} {row['lb']:7.1f} "
-                      f"{row['ratio']:6.3f} {row['max']:6.3f} {row['time']:7.2f} | {ptxt}", flush=True)
+                      f"{row['ratio']:6.3f} {row['max']:6.3f} {row['time']:7.2f} {otxt} | {ptxt}", flush=True)
     all_r = [r for row in rows for r in row["ratios"]]
     print()
     print(f"exact: {len(all_r)} instances, reached κ on {sum(row['reached'] * len(row['ratios']) for row in rows) / max(len(all_r), 1):.1f} %,"
           f" mean added/bound = {statistics.mean(all_r):.4f}, max = {max(all_r):.3f}")
+    pairs = [p for row in rows for p in row["opt"]]
+    if pairs:
+        same = sum(1 for a, o in pairs if a == o)
+        ro = [1.0 if o == 0 and a == 0 else a / o for a, o in pairs]
+        print(f"exact vs the ILP optimum (n ≤ {args.ilp_max_n}, simple graphs): equal on {same}/{len(pairs)} "
+              f"instances, mean added/optimum = {statistics.mean(ro):.4f}, max = {max(ro):.3f}")
     if not args.no_paper:
         pr = [row["p_reached"] for row in rows]
         print(f"paper Algorithm 1: reached κ on {statistics.mean(pr):.1f} % of (family, n, κ) cells on average, "

@@ -402,3 +402,30 @@ def test_cli_augment_fig1(tmp_path, scenario_path, capsys):
     assert rc == (0 if j["reached"] else 1)
     rc = main(["augment", str(src), "--kappa", "2", "--range", "1.0"])
     assert rc == 2 and "unreachable under the candidate restriction" in capsys.readouterr().err
+
+
+def test_optimal_augmentation_matches_exhaustive_search():
+    cases = [nx.path_graph(["a", "b", "c", "d", "e"]), nx.star_graph(4),
+             nx.DiGraph([(0, 1), (1, 2), (2, 0), (2, 3)]), nx.DiGraph([(0, 1), (1, 2), (2, 3)])]
+    for G in cases:
+        for k in (1, 2, 3):
+            if len(G) < k + 1:
+                continue
+            non = [(u, v) for u in G for v in G if u != v and not G.has_edge(u, v)
+                   and (G.is_directed() or str(u) < str(v))]
+            opt = next(m for m in range(len(non) + 1)
+                       if any(brute_lambda(nx.compose(G, G.__class__(list(add)))) >= k
+                              for add in itertools.combinations(non, m)))
+            o = R.optimal_augmentation(G, k)
+            assert o.n_added == opt and brute_lambda(o.apply(G)) >= k
+            assert o.lower_bound <= opt <= R.augment(G, k).n_added
+
+
+def test_optimal_augmentation_costs_and_infeasible():
+    P = nx.path_graph(["a", "b", "c", "d"])
+    o = R.optimal_augmentation(P, 2, costs={("a", "d"): 5.0})
+    assert o.total_cost == 2.0 and sorted(map(sorted, o.added_links)) in ([["a", "c"], ["b", "d"]],)
+    o = R.optimal_augmentation(P, 2)
+    assert o.added_links in ((("a", "d"),), (("d", "a"),)) and o.total_cost == 1.0
+    with pytest.raises(R.AugmentationInfeasible, match="'a'"):
+        R.optimal_augmentation(P, 2, candidates=[("b", "d")])
