@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -30,6 +31,15 @@ import zenoh
 from itsobs_mesh.runtime import security
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+#: Zenoh receive threads of a router process (Zenoh's default is 2).  Measured here with Zenoh
+#: 1.10: when a host vanishes, the router closes each of its links from a receive thread, and
+#: that close() blocks in the kernel for as long as unsent data lingers (SO_LINGER is 10 s in
+#: Zenoh 1.10, so until the link comes back or 10 s pass).  With the default 2 threads, a host
+#: with two agents that drops off froze *all* routing for that long (tests/integration/
+#: test_netns.py); with more threads only the dead links wait.  A router should have more
+#: receive threads than links that can die at once.
+ROUTER_RX_THREADS = 16
 
 _SUPPORTED_PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream")
 
@@ -157,8 +167,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def set_runtime_threads(environ=os.environ) -> str:
+    """Give this process's Zenoh runtime :data:`ROUTER_RX_THREADS` receive threads, unless the
+    user already set ``ZENOH_RUNTIME``.  Must run before the first session is opened (Zenoh
+    reads the variable once per process).  Returns the value in effect."""
+    environ.setdefault("ZENOH_RUNTIME", f"(rx: (worker_threads: {ROUTER_RX_THREADS}))")
+    return environ["ZENOH_RUNTIME"]
+
+
 def run_router(args: argparse.Namespace) -> int:
     """Run until SIGINT/SIGTERM, then close cleanly: 0; bad config: 2; cannot open (port busy): 1."""
+    set_runtime_threads()
     zenoh.init_log_from_env_or("warn")
     try:
         conf = router_config(listen=args.listen, config_file=args.config, connect=args.connect)

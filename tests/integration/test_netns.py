@@ -3,9 +3,13 @@
 Layout: namespace ``R`` runs ``itsobs-mesh router``; hosts ``H1`` and ``H2`` each have one veth
 link to ``R`` only (10.77.1.0/24 and 10.77.2.0/24, no route between H1 and H2), so every message
 between them crosses the router.  Processes on the hosts join as Zenoh clients with
-``security.client_via_routers`` (1 s lease, fast reconnect).  Cutting H1's link must be seen by
-H2 as H1's liveliness token going away well inside the 10 s Zenoh default lease, and restoring
-it must bring H1 back without restarting anything.
+``security.client_via_routers`` (1 s lease, fast reconnect).
+
+* Bare Zenoh: cutting H1's link must be seen by H2 as H1's liveliness token going away well
+  inside the 10 s Zenoh default lease, and restoring it brings H1 back without restarting anything.
+* Real agents of ``paper-fig1.toml`` (world in R, AVs a, b on H1, c, d on H2): a lockstep run gives
+  the very estimates of the single-process ``simulate``; cutting H2 in a realtime run is seen as
+  AVs c and d failing (their tokens vanish, the world goes on with a and b).
 
 Needs root and iproute2.  Skips when namespaces are unavailable, unless ``ITSOBS_REQUIRE_NETNS=1``
 (CI), where that is a failure.
@@ -13,6 +17,7 @@ Needs root and iproute2.  Skips when namespaces are unavailable, unless ``ITSOBS
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import shutil
@@ -25,9 +30,16 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from zenoh_probe import Probe, RouterProcess  # noqa: E402
+from zenoh_probe import ModuleProcess, Probe, RouterProcess  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 from itsobs_mesh.runtime import security  # noqa: E402
+from itsobs_mesh.scenario import load_scenario  # noqa: E402
+from itsobs_mesh.simulate import simulate  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+FIG1 = REPO / "deploy" / "scenarios" / "paper-fig1.toml"
 
 pytestmark = [pytest.mark.integration, pytest.mark.netns]
 
@@ -119,37 +131,153 @@ def test_hosts_have_no_direct_route(three_hosts):
 
 
 def test_traffic_through_router_link_cut_and_heal(three_hosts, tmp_path):
+    """Two clients on H1 (a host with two agents), one on H2, a watcher beside the router.
+
+    Cutting H1 is seen by H2 within the 1 s lease; meanwhile the router keeps forwarding between
+    the hosts still up (with Zenoh's default 2 receive threads it froze until the link came back:
+    each dead link's close() blocks a receive thread on SO_LINGER, see router.ROUTER_RX_THREADS);
+    restoring the link brings H1's clients back by themselves."""
     hosts = three_hosts
     run = f"netns{secrets.token_hex(3)}"
     (h1, h2), (link1, _) = hosts.host_ns, hosts.host_links
-    with RouterProcess(["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"], prefix=hosts.exec_prefix(hosts.router_ns)) as router, \
+    r_ns = hosts.exec_prefix(hosts.router_ns)
+    with RouterProcess(["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"], prefix=r_ns) as router, \
             Probe(_client_config(tmp_path, "a", hosts.router_addr[0]), run, "a", hosts.exec_prefix(h1)) as a, \
-            Probe(_client_config(tmp_path, "b", hosts.router_addr[1]), run, "b", hosts.exec_prefix(h2)) as b:
-        for p in (a, b):
+            Probe(_client_config(tmp_path, "a", hosts.router_addr[0]), run, "a2", hosts.exec_prefix(h1)) as a2, \
+            Probe(_client_config(tmp_path, "b", hosts.router_addr[1]), run, "b", hosts.exec_prefix(h2)) as b, \
+            Probe(_client_config(tmp_path, "w", "127.0.0.1"), run, "w", r_ns) as w:
+        for p in (a, a2, b, w):
             p.wait_for(lambda ev: ev["ev"] == "ready", 20)
         # Traffic flows both ways through the router, and each sees the other alive.
         b.wait_for(_msg_from("a"), 10)
+        b.wait_for(_msg_from("a2"), 10)
         a.wait_for(_msg_from("b"), 10)
         b.wait_for(_alive("a", "put"), 10)
 
         t_down = time.monotonic()
         _ip("-n", h1, "link", "set", link1, "down")
         gone = b.wait_for(_alive("a", "delete", t_down), DETECT_TIMEOUT_S)
+        b.wait_for(_alive("a2", "delete", t_down), DETECT_TIMEOUT_S)
         detect_s = gone["t"] - t_down
-        # After the token is gone, nothing more arrives from a while its link is down.
-        time.sleep(0.3)
-        t_quiet = time.monotonic()
-        time.sleep(0.5)
-        assert not [ev for ev in b.events if _msg_from("a", t_quiet)(ev)]
-
+        time.sleep(3.0)                    # the window in which a frozen router would show
         t_up = time.monotonic()
+        # After the tokens are gone nothing more arrives from H1, but H2 <-> R traffic goes on.
+        assert not [ev for ev in b.events if _msg_from("a", gone["t"] + 0.3)(ev) and ev["t"] < t_up]
+        b_at_w = [ev["t"] for ev in w.events if _msg_from("b", t_down)(ev) and ev["t"] < t_up]
+        worst_gap = max(np.diff([t_down, *b_at_w, t_up]))
+        assert worst_gap < 1.5, f"router stopped forwarding for {worst_gap:.2f} s while H1 was cut"
+
         _ip("-n", h1, "link", "set", link1, "up")
         back = b.wait_for(_alive("a", "put", t_up), HEAL_TIMEOUT_S)
+        b.wait_for(_alive("a2", "put", t_up), HEAL_TIMEOUT_S)
         b.wait_for(_msg_from("a", back["t"]), 5)
         a.wait_for(_msg_from("b", t_up), 5)
         heal_s = back["t"] - t_up
         print(f"\nnetns: link cut seen by the other host after {detect_s:.3f} s, "
-              f"healed {heal_s:.3f} s after link up (lease {security.LEASE_MS} ms)")
+              f"healed {heal_s:.3f} s after link up (lease {security.LEASE_MS} ms); "
+              f"longest pause of H2->R traffic during the cut {worst_gap:.3f} s")
         assert router.proc.poll() is None
     assert router.proc.returncode == 0
     assert a.proc.returncode == 0 and b.proc.returncode == 0
+
+
+class Fig1AcrossHosts:
+    """Router and world in R, AVs a, b on H1 and c, d on H2, all clients of the router."""
+
+    HOST_OF = {"a": 0, "b": 0, "c": 1, "d": 1}
+
+    def __init__(self, hosts: Hosts, tmp_path: Path, run: str, world_args: list[str]) -> None:
+        self.hosts, self.run = hosts, run
+        self.result = tmp_path / "result.json"
+        local = _client_config(tmp_path, "world", "127.0.0.1")      # R's own loopback
+        self.configs = [_client_config(tmp_path, f"h{i + 1}", hosts.router_addr[i]) for i in range(2)]
+        self.procs: list[ModuleProcess] = []
+        self.router = RouterProcess(["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"],
+                                    prefix=hosts.exec_prefix(hosts.router_ns))
+        try:
+            self.agents = {}
+            for av, h in self.HOST_OF.items():
+                self.agents[av] = self._spawn(
+                    "itsobs_mesh.runtime.agent", hosts.host_ns[h],
+                    ["--scenario", str(FIG1), "--id", av, "--run", run, "--zenoh-config", str(self.configs[h])])
+            self.world = self._spawn("itsobs_mesh.runtime.world", hosts.router_ns,
+                                     ["--scenario", str(FIG1), "--run", run, "--zenoh-config", str(local),
+                                      "--result", str(self.result), *world_args])
+        except BaseException:
+            self.close()
+            raise
+
+    def _spawn(self, module: str, ns: str, args: list[str]) -> ModuleProcess:
+        p = ModuleProcess(module, args, self.hosts.exec_prefix(ns))
+        self.procs.append(p)
+        return p
+
+    def close(self) -> None:
+        for p in self.procs:
+            p.close()
+        self.router.stop()
+
+    def outputs(self) -> str:
+        return "\n".join(f"--- {name}:\n{p.output()}" for name, p in [("world", self.world), *self.agents.items()])
+
+
+def test_paper_fig1_across_hosts_equals_single_host(three_hosts, tmp_path):
+    steps = 200
+    run = Fig1AcrossHosts(three_hosts, tmp_path, f"fig1{secrets.token_hex(3)}", ["--steps", str(steps)])
+    try:
+        assert run.world.wait(180) == 0, run.world.output()
+        for av, p in run.agents.items():
+            assert p.wait(30) == 0, f"agent {av}: {p.output()}"
+    finally:
+        run.close()
+    assert run.router.proc.returncode == 0
+    result = json.loads(run.result.read_text())
+    assert result["completed"] and result["steps"] == steps
+    assert result["messages_per_step"] == 4.0
+    got = np.load(run.result.with_suffix(".npz"))["estimates"]
+    ref = simulate(load_scenario(FIG1), steps=steps)
+    assert got.shape == ref.estimates.shape and not np.isnan(got).any()
+    diff = float(np.max(np.abs(got - ref.estimates)))
+    print(f"\nnetns fig1: {steps} lockstep steps across 3 namespaces, max |x̂ - x̂_simulate| = {diff:.3g}")
+    assert diff <= 1e-9
+
+
+def test_cutting_a_host_is_seen_as_its_avs_failing(three_hosts, tmp_path):
+    hosts = three_hosts
+    steps = 200                                        # realtime, dt = 0.05 s: 10 s of run
+    run_id = f"cut{secrets.token_hex(3)}"
+    run = Fig1AcrossHosts(hosts, tmp_path, run_id, ["--steps", str(steps), "--mode", "realtime"])
+    watch = None
+    try:
+        watch = Probe(_client_config(tmp_path, "watch", "127.0.0.1"), run_id, "watch",
+                      hosts.exec_prefix(hosts.router_ns), watch=True)
+        watch.wait_for(_msg_from("c"), 120)              # the run is going (startup: design, imports)
+        watch.wait_for(_msg_from("a"), 5)
+        time.sleep(1.0)
+        t_cut = time.monotonic()
+        _ip("-n", hosts.host_ns[1], "link", "set", hosts.host_links[1], "down")
+        gone = {av: watch.wait_for(_alive(av, "delete", t_cut), DETECT_TIMEOUT_S)["t"] - t_cut for av in "cd"}
+        # a and b go on: their messages keep flowing after c and d are gone
+        watch.wait_for(_msg_from("a", max(gone.values()) + t_cut + 0.5), 5)
+        # c and d lost the world with the link: they stop by themselves
+        for av in "cd":
+            assert run.agents[av].wait(15) == 0
+            assert "world's liveliness token went away" in run.agents[av].output()
+        _ip("-n", hosts.host_ns[1], "link", "set", hosts.host_links[1], "up")
+        assert run.world.wait(60) == 0, run.world.output()
+        for av in "ab":
+            assert run.agents[av].wait(30) == 0, run.agents[av].output()
+        print(f"\nnetns fig1 realtime: host H2 cut, AVs c, d seen failing after "
+              f"{gone['c']:.3f} s, {gone['d']:.3f} s")
+    except AssertionError as exc:
+        run.close()
+        raise AssertionError(f"{exc}\n{run.outputs()}") from None
+    finally:
+        if watch is not None:
+            watch.close()
+        run.close()
+    result = json.loads(run.result.read_text())
+    assert result["completed"]
+    with_est = {av: v["steps_with_estimate"] for av, v in result["per_av"].items()}
+    assert with_est["a"] == with_est["b"] == steps
+    assert 0 < with_est["c"] < steps and 0 < with_est["d"] < steps

@@ -1,9 +1,10 @@
 """A bare Zenoh test process, and the test-side handle that drives it.
 
-Run as ``python zenoh_probe.py CONFIG.json5 RUN NAME``: opens a session with the config,
-declares the liveliness token ``itsobs/RUN/alive/av/NAME``, watches ``itsobs/RUN/alive/**``
+Run as ``python zenoh_probe.py CONFIG.json5 RUN NAME [--watch]``: opens a session with the
+config, declares the liveliness token ``itsobs/RUN/alive/av/NAME``, watches ``itsobs/RUN/alive/**``
 and ``itsobs/RUN/av/*/msg``, publishes ``itsobs/RUN/av/NAME/msg`` every 50 ms, and prints one
-JSON line per event (``ready``, ``alive``, ``msg``, ``put``).  A stdin line ``put KEY TEXT``
+JSON line per event (``ready``, ``alive``, ``msg``, ``put``).  ``--watch`` only watches (no token,
+no publishing), to observe a run of real agents without disturbing it.  A stdin line ``put KEY TEXT``
 publishes once; stdin EOF or SIGTERM closes the session and exits 0.
 
 :class:`Probe` starts such a process (optionally prefixed, e.g. by ``ip netns exec NS``),
@@ -27,9 +28,10 @@ from pathlib import Path
 PERIOD_S = 0.05
 
 
-def _serve(config: str, run: str, name: str) -> int:
+def _serve(config: str, run: str, name: str, watch: bool = False) -> int:
     import zenoh
 
+    pad = int(os.environ.get("ITSOBS_PROBE_PAD", "0"))   # extra payload bytes per message
     zenoh.init_log_from_env_or("error")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -45,7 +47,9 @@ def _serve(config: str, run: str, name: str) -> int:
         emit(ev="alive", key=str(s.key_expr), kind="put" if s.kind == zenoh.SampleKind.PUT else "delete")
 
     def on_msg(s) -> None:
-        emit(ev="msg", key=str(s.key_expr), data=s.payload.to_bytes().decode(errors="replace"))
+        data = s.payload.to_bytes()
+        head = data.split(b" ", 1)[0]
+        emit(ev="msg", key=str(s.key_expr), data=head.decode() if head.isdigit() else f"<{len(data)} bytes>")
 
     def read_stdin() -> None:
         for line in sys.stdin:
@@ -56,7 +60,7 @@ def _serve(config: str, run: str, name: str) -> int:
         stop.set()
 
     with zenoh.open(zenoh.Config.from_file(config)) as session:
-        token = session.liveliness().declare_token(f"itsobs/{run}/alive/av/{name}")
+        token = None if watch else session.liveliness().declare_token(f"itsobs/{run}/alive/av/{name}")
         alive = session.liveliness().declare_subscriber(f"itsobs/{run}/alive/**", on_alive, history=True)
         msgs = session.declare_subscriber(f"itsobs/{run}/av/*/msg", on_msg)
         try:
@@ -64,25 +68,28 @@ def _serve(config: str, run: str, name: str) -> int:
             threading.Thread(target=read_stdin, daemon=True).start()
             seq = 0
             while not stop.wait(PERIOD_S):
-                session.put(f"itsobs/{run}/av/{name}/msg", str(seq).encode())
-                seq += 1
+                if not watch:
+                    session.put(f"itsobs/{run}/av/{name}/msg", str(seq).encode() + b" " * pad)
+                    seq += 1
         finally:
             msgs.undeclare()
             alive.undeclare()
-            token.undeclare()
+            if token is not None:
+                token.undeclare()
     return 0
 
 
 class Probe:
     """A running probe process; ``events`` fills as it prints. Use as a context manager."""
 
-    def __init__(self, config: Path, run: str, name: str, prefix: tuple[str, ...] = ()) -> None:
+    def __init__(self, config: Path, run: str, name: str, prefix: tuple[str, ...] = (),
+                 watch: bool = False) -> None:
         self.name = name
         self.events: list[dict] = []
         self._q: queue.Queue = queue.Queue()
         self._err = tempfile.TemporaryFile(mode="w+")
         self.proc = subprocess.Popen([*prefix, sys.executable, str(Path(__file__).resolve()),
-                                      str(config), run, name],
+                                      str(config), run, name, *(["--watch"] if watch else [])],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err,
                                      text=True)
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -155,10 +162,10 @@ class Probe:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 4:
-        print("usage: zenoh_probe.py CONFIG RUN NAME", file=sys.stderr)
+    if len(sys.argv) not in (4, 5) or sys.argv[4:] not in ([], ["--watch"]):
+        print("usage: zenoh_probe.py CONFIG RUN NAME [--watch]", file=sys.stderr)
         raise SystemExit(2)
-    raise SystemExit(_serve(*sys.argv[1:]))
+    raise SystemExit(_serve(*sys.argv[1:4], watch=len(sys.argv) == 5))
 
 
 class RouterProcess:
@@ -175,13 +182,16 @@ class RouterProcess:
         threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout] + [lines.put(None)],
                          daemon=True).start()
         self.lines = lines
-        try:
-            first = lines.get(timeout=timeout)
-        except queue.Empty:
-            first = None
-        if first is None or "listening on" not in first:
-            self.stop()
-            raise AssertionError(f"router did not start (rc={self.proc.returncode}): {first!r} {self.stderr()}")
+        deadline = time.monotonic() + timeout
+        first = None
+        while first is None or "itsobs-mesh router " not in first:   # Zenoh's own log lines also go to stdout
+            try:
+                first = lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                first = None
+            if first is None:
+                self.stop()
+                raise AssertionError(f"router did not start (rc={self.proc.returncode}): {self.stderr()}")
         self.banner = first.strip()
 
     def stderr(self) -> str:
@@ -210,3 +220,35 @@ class RouterProcess:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+class ModuleProcess:
+    """``python -m MODULE ARGS`` of this repo (optionally prefixed); reaped by :meth:`close`."""
+
+    def __init__(self, module: str, args: list[str], prefix: tuple[str, ...] = ()) -> None:
+        repo = Path(__file__).resolve().parents[2]
+        self.module = module
+        self._err = tempfile.TemporaryFile(mode="w+")
+        env = dict(os.environ, PYTHONPATH=str(repo))
+        self.proc = subprocess.Popen([*prefix, sys.executable, "-m", module, *args], stdin=subprocess.DEVNULL,
+                                     stdout=self._err, stderr=subprocess.STDOUT, text=True, env=env, cwd=repo)
+
+    def output(self) -> str:
+        self._err.seek(0)
+        return self._err.read()[-4000:]
+
+    def wait(self, timeout: float) -> int:
+        """The exit code; AssertionError (with the output) if it does not exit in time."""
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{self.module} still running after {timeout} s: {self.output()}") from None
+
+    def close(self, timeout: float = 5.0) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout)
