@@ -204,6 +204,7 @@ def _add_simulate(sub) -> None:
     p.add_argument("--steps", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--design", help="a design file written by `itsobs-mesh design -o`")
+    p.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording of the run")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_simulate)
 
@@ -214,6 +215,10 @@ def _cmd_simulate(args) -> int:
     scenario = _scenario(args.scenario, args.steps, args.seed)
     design = _load_design_arg(scenario, args.design)
     result = simulate(scenario, design, progress=Progress(f"simulate {scenario.name}"))
+    if args.record:
+        from itsobs_mesh.runtime.recording import record_simulation
+
+        record_simulation(result, args.record)
     summary = result.summary()
     if args.json:
         print_json(summary)
