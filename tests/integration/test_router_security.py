@@ -310,3 +310,62 @@ def test_two_secured_routers_linked(tmp_path):
                     time.sleep(0.1)
                 inbox.wait("itsobs/r1/av/a/msg", b"marker")
                 assert inbox.keys() == {"itsobs/r1/av/a/msg"}
+
+
+def test_secured_paper_fig1_run_is_exact_and_shrugs_off_an_authenticated_intruder(tmp_path):
+    """Real agents and world of paper-fig1.toml, each with its own credential, through a secured
+    router. During the run an intruder holding AV a's credential publishes a valid ``stop`` on
+    ``ctl/`` (fault injection without the ctl credential) and garbage on AV b's key. The router
+    drops both: the run completes, nobody counts a bad message, and the estimates are exactly
+    those of the single-process ``simulate``."""
+    from itsobs_mesh.runtime import codec
+    from itsobs_mesh.scenario import load_scenario
+    from itsobs_mesh.simulate import simulate
+
+    import numpy as np
+    from zenoh_probe import ModuleProcess
+
+    fig1 = REPO / "deploy/scenarios/paper-fig1.toml"
+    scenario = load_scenario(fig1)
+    port = free_port()
+    dep = security.init_deployment(tmp_path / "kit", scenario.av_ids, ["127.0.0.1"], port=port,
+                                   listen_host="127.0.0.1")
+    steps, run_id = 400, f"sec{free_port()}"
+    result = tmp_path / "result.json"
+    procs: list[ModuleProcess] = []
+    attacks = 0
+    with RouterProcess(["--config", str(dep.router_config)]):
+        try:
+            for av in scenario.av_ids:
+                procs.append(ModuleProcess("itsobs_mesh.runtime.agent", [
+                    "--scenario", str(fig1), "--id", av, "--run", run_id,
+                    "--zenoh-config", str(dep.client_configs[security.av_user(av)])]))
+            world = ModuleProcess("itsobs_mesh.runtime.world", [
+                "--scenario", str(fig1), "--run", run_id, "--steps", str(steps), "--result", str(result),
+                "--zenoh-config", str(dep.client_configs["world"])])
+            procs.append(world)
+            with session(dep.client_configs["av-a"]) as intruder, \
+                    subscribed(intruder, f"itsobs/{run_id}/av/*/msg") as seen:
+                deadline = time.monotonic() + 120
+                while not seen.items and world.proc.poll() is None and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                assert seen.items, f"the run did not start: {world.output()}"
+                stop = codec.encode_control(codec.Control("stop"))
+                while world.proc.poll() is None and time.monotonic() < deadline:
+                    intruder.put(f"itsobs/{run_id}/ctl/stop", stop)
+                    intruder.put(f"itsobs/{run_id}/av/b/msg", b"\x00garbage")
+                    attacks += 1
+                    time.sleep(0.005)
+            assert world.wait(60) == 0, world.output()
+            for p in procs[:-1]:
+                assert p.wait(30) == 0, p.output()
+        finally:
+            for p in procs:
+                p.close()
+    assert attacks > 0
+    res = json.loads(result.read_text())
+    assert res["completed"] and res["steps"] == steps and res["exit_reason"] == ""
+    assert res["world_decode_errors"] == 0
+    got = np.load(result.with_suffix(".npz"))["estimates"]
+    ref = simulate(scenario, steps=steps)
+    assert not np.isnan(got).any() and float(np.max(np.abs(got - ref.estimates))) <= 1e-9
