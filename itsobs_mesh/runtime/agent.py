@@ -123,6 +123,9 @@ class Counters:
     received: int = 0  # valid neighbour messages accepted (deliveries to this AV)
     published: int = 0
     not_delivered: int = 0  # heard but dropped by the fault state (link down, loss, delay)
+    wait_sensor_s: float = 0.0  # wall time spent waiting for the world's tick
+    wait_nbrs_s: float = 0.0  # wall time spent waiting for neighbours' messages
+    work_s: float = 0.0  # wall time spent publishing and computing in the step loop
 
 
 @dataclass
@@ -169,6 +172,7 @@ class Agent:
         self.exit_reason = ""
         self.live: Liveliness | None = None
         self._lock = threading.Lock()  # counters and status fields read by the queryable
+        self._matrices = codec.MatrixCache()  # callbacks of one subscriber never run concurrently per key
 
     # ----------------------------------------------------------------- hooks for faults (issue 6)
     def set_faults(self, state: "FaultState | None", seed: int | None = None) -> None:
@@ -195,7 +199,7 @@ class Agent:
             self._bad(key, "not the key of an in-neighbour")
             return
         try:
-            m = codec.decode_av_message(sample.payload.to_bytes(), sender=sender, dim=self.dim)
+            m = codec.decode_av_message(sample.payload.to_bytes(), sender=sender, dim=self.dim, cache=self._matrices)
         except codec.CodecError as exc:
             self._bad(key, str(exc))
             return
@@ -322,7 +326,9 @@ class Agent:
         cond = self.inbox.cond
         while not self.stop.is_set():
             step = self.k + 1
+            t0 = time.perf_counter()
             reading = self._wait_sensor(step)
+            t1 = time.perf_counter()
             if reading is None:
                 if self.stop.is_set():
                     break
@@ -347,6 +353,7 @@ class Agent:
                 self.counters.published += 1
 
             deadline = t_recv + (reading.deadline_ms / 1000.0 if realtime else self.stall_timeout)
+            t2 = time.perf_counter()
             with cond:
                 while not self.stop.is_set():
                     got = self.inbox.msgs.get(step, {})
@@ -362,6 +369,7 @@ class Agent:
                 if self.stop.is_set():
                     break
                 got = self.inbox.msgs.pop(step, {})
+                t3 = time.perf_counter()
                 faults, seed = self.faults, self.fault_seed
             estimates: dict[int, np.ndarray] = {self.i: self.est}
             meas: dict[int, Measurement] = {}
@@ -391,6 +399,9 @@ class Agent:
                 for s in [s for s in self.inbox.msgs if s <= step]:
                     del self.inbox.msgs[s]
             with self._lock:
+                self.counters.wait_sensor_s += t1 - t0
+                self.counters.wait_nbrs_s += t3 - t2
+                self.counters.work_s += (t2 - t1) + (time.perf_counter() - t3)
                 self.heard_last, self.missed_last = tuple(heard), tuple(missed)
                 self.counters.skipped_gone += n_gone
                 self.counters.not_delivered += n_undelivered

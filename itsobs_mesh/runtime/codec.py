@@ -103,7 +103,7 @@ def _unpack_array(obj: Any, what: str, shape: tuple[int | None, ...]) -> np.ndar
     if not isinstance(b, bytes) or len(b) != math.prod(s) * dt.itemsize:
         raise CodecError(f"{what}: {len(b) if isinstance(b, bytes) else type(b).__name__} bytes do not fit shape {tuple(s)}")
     a = np.frombuffer(b, dtype=dt).reshape(s)
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise CodecError(f"{what}: contains NaN or Inf")
     return a
 
@@ -114,17 +114,43 @@ def _pack_measurement(m: Measurement | None) -> dict | None:
     return {"y": _pack_array(m.y), "C": _pack_array(m.C), "R": _pack_array(m.R)}
 
 
-def _unpack_measurement(obj: Any, dim: int | None) -> Measurement | None:
+class MatrixCache:
+    """Remembers the last validated (C, R) per sender: a sensor's C and R rarely change, so an
+    identical byte string (compared, not trusted) is not decoded and validated again."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, tuple[Any, Any, np.ndarray, np.ndarray]] = {}
+
+    def get(self, sender: str, c_obj: Any, r_obj: Any) -> tuple[np.ndarray, np.ndarray] | None:
+        hit = self._last.get(sender)
+        if hit is not None and hit[0] == c_obj and hit[1] == r_obj:
+            return hit[2], hit[3]
+        return None
+
+    def put(self, sender: str, c_obj: Any, r_obj: Any, C: np.ndarray, R: np.ndarray) -> None:
+        self._last[sender] = (c_obj, r_obj, C, R)
+
+
+_MEAS_FIELDS = frozenset({"y", "C", "R"})
+
+
+def _unpack_measurement(obj: Any, dim: int | None, cache: MatrixCache | None = None,
+                        sender: str = "") -> Measurement | None:
     if obj is None:
         return None
-    if not isinstance(obj, dict) or set(obj) != {"y", "C", "R"}:
+    if not isinstance(obj, dict) or obj.keys() != _MEAS_FIELDS:
         raise CodecError("measurement: expected fields y, C, R")
     y = _unpack_array(obj["y"], "measurement.y", (None,))
     p = y.shape[0]
     if p == 0:
         raise CodecError("measurement.y: empty")
+    hit = cache.get(sender, obj["C"], obj["R"]) if cache is not None else None
+    if hit is not None and hit[0].shape == (p, dim if dim is not None else hit[0].shape[1]):
+        return Measurement(y, *hit)
     C = _unpack_array(obj["C"], "measurement.C", (p, dim))
     R = _unpack_array(obj["R"], "measurement.R", (p, p))
+    if cache is not None:
+        cache.put(sender, obj["C"], obj["R"], C, R)
     return Measurement(y, C, R)
 
 
@@ -189,15 +215,23 @@ def encode_av_message(m: AvMessage) -> bytes:
                         "m": _pack_measurement(m.measurement), "at": float(m.sent_at)})
 
 
-def decode_av_message(payload: bytes, *, sender: str | None = None, dim: int | None = None) -> AvMessage:
-    """Decode and validate; ``sender`` is the AV the key says it is from, ``dim`` the state size Nm."""
-    o = _unpack(payload, "av", {"k", "s", "x", "m", "at"})
+_AV_FIELDS = frozenset({"k", "s", "x", "m", "at"})
+
+
+def decode_av_message(payload: bytes, *, sender: str | None = None, dim: int | None = None,
+                      measurement: bool = True, cache: MatrixCache | None = None) -> AvMessage:
+    """Decode and validate; ``sender`` is the AV the key says it is from, ``dim`` the state size Nm.
+
+    ``measurement=False`` (the world's scorekeeping, which needs only the estimate) skips decoding
+    the measurement part and returns it as None.
+    """
+    o = _unpack(payload, "av", _AV_FIELDS)
     step = _int(o, "k", 0)
     who = _str(o, "s")
     if sender is not None and who != sender:
         raise CodecError(f"sender {who!r} does not match its key (AV {sender!r})")
     x = _unpack_array(o["x"], "estimate", (dim,))
-    meas = _unpack_measurement(o["m"], x.shape[0])
+    meas = _unpack_measurement(o["m"], x.shape[0], cache, who) if measurement else None
     return AvMessage(step, who, x, meas, _float(o, "at"))
 
 

@@ -318,7 +318,8 @@ def run_scenario(
                     raise RunError(f"run {run_id}: not every process joined within {join_timeout:g} s; missing "
                                    + ", ".join(f"{r}/{i}" for r, i in sorted(missing)))
             if on_ready is not None:
-                on_ready({"run_id": run_id, "endpoints": ep, "workdir": str(workdir)})
+                on_ready({"run_id": run_id, "endpoints": ep, "workdir": str(workdir),
+                          "pids": {c.name: c.proc.pid for c in children.items}})
             session.put(keys.ctl("run"), codec.encode_control(codec.Control("start")))
             limit = run_timeout if run_timeout is not None else (
                 join_timeout + 30.0 + steps * (scn.dt * 1.5 if mode == "realtime" else 0.5))

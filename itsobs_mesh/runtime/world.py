@@ -103,7 +103,7 @@ class WorldProcess:
             self._bad(key, "not the key of a scenario AV")
             return
         try:
-            m = codec.decode_av_message(payload, sender=av, dim=self.dim)
+            m = codec.decode_av_message(payload, sender=av, dim=self.dim, measurement=False)
         except codec.CodecError as exc:
             self._bad(key, str(exc))
             return
@@ -285,20 +285,30 @@ class WorldProcess:
                 time.sleep(0.02)
         return not self.stop.is_set()
 
-    def _publish_step(self, sensor_pubs, truth_pub) -> None:
+    def _prepare_step(self):
+        """Draw the next step and encode its payloads (done while the AVs work on the current one)."""
         k, x, readings = self.world.step()
-        self.truth[k] = x
+        truth = codec.encode_truth(codec.Truth(k, x))
+        # the tick time is stamped at publication; it only feeds latency statistics, so the
+        # readings carry the preparation time plus at most one step
         now = time.time()
-        truth_pub.put(codec.encode_truth(codec.Truth(k, x)))
+        sensors = {a: codec.encode_sensor(codec.SensorReading(k, a, self.steps, readings.get(a), now, self.deadline_ms))
+                   for a in self.ids}
+        return k, x, truth, sensors
+
+    def _publish(self, prepared, sensor_pubs, truth_pub) -> None:
+        k, x, truth, sensors = prepared
+        self.truth[k] = x
+        truth_pub.put(truth)
         for a, pub in sensor_pubs.items():
-            r = codec.SensorReading(k, a, self.steps, readings.get(a), now, self.deadline_ms)
-            pub.put(codec.encode_sensor(r))
+            pub.put(sensors[a])
         with self.cond:
             self.k = k
 
     def _steps(self, sensor_pubs, truth_pub) -> None:
         self.t_start = time.monotonic()
         dt = self.scenario.dt
+        nxt = self._prepare_step()
         for k in range(1, self.steps + 1):
             if self.stop.is_set():
                 return
@@ -310,10 +320,11 @@ class WorldProcess:
                         return
                 elif wait < -0.5 * dt:
                     self.overruns += 1
-                self._publish_step(sensor_pubs, truth_pub)
-                continue
-            self._publish_step(sensor_pubs, truth_pub)
-            self._barrier(k)
+            self._publish(nxt, sensor_pubs, truth_pub)
+            if k < self.steps:
+                nxt = self._prepare_step()
+            if self.mode == "lockstep":
+                self._barrier(k)
 
     def _barrier(self, k: int) -> None:
         """Lockstep: wait until every live AV has published its message of step k."""

@@ -169,3 +169,19 @@ def test_well_enveloped_random_fields_only_ever_raise_codec_error(obj):
         codec.decode_av_message(raw(obj), sender="a", dim=DIM)
     except CodecError:
         pass
+
+
+def test_matrix_cache_reuses_identical_matrices_and_revalidates_changed_ones():
+    cache = codec.MatrixCache()
+    m1 = av_msg()
+    a = codec.decode_av_message(codec.encode_av_message(m1), sender="a", dim=DIM, cache=cache)
+    b = codec.decode_av_message(codec.encode_av_message(av_msg(step=6)), sender="a", dim=DIM, cache=cache)
+    assert b.measurement.C is a.measurement.C  # same bytes: reused
+    bad_C = m1.measurement.C.copy()
+    bad_C[0, 0] = np.nan
+    bad = av_msg(measurement=Measurement(m1.measurement.y, bad_C, m1.measurement.R))
+    with pytest.raises(CodecError, match="NaN"):
+        codec.decode_av_message(codec.encode_av_message(bad), sender="a", dim=DIM, cache=cache)
+    other = meas(seed=3)
+    c = codec.decode_av_message(codec.encode_av_message(av_msg(measurement=other)), sender="a", dim=DIM, cache=cache)
+    assert np.array_equal(c.measurement.C, other.C)

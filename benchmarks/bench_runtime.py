@@ -1,0 +1,391 @@
+"""Runtime benchmark: lockstep speed vs a bare Zenoh lockstep round, realtime misses/RSS/CPU, messages per step.
+
+    python benchmarks/bench_runtime.py                 # everything (several minutes on 2 cores)
+    python benchmarks/bench_runtime.py --only lockstep --reps 2
+    python benchmarks/bench_runtime.py --only realtime --rt-steps 1200
+
+*Lockstep*: ``run_scenario(mode="lockstep")`` of the 4-, 16- and 32-AV scenarios, next to a *bare
+round* measured in the same invocation: the same processes (a hub, a world, one per AV) on the same
+loopback mesh, the same subscriptions (each AV to its in-neighbours and its sensor key, the world to
+every AV message), the same message sizes (those the codec produces for that scenario) and the same
+clock (the world publishes step k+1 once every AV published step k; an AV publishes on its sensor
+tick and waits for its in-neighbours) — but no codec, no observer math, no bookkeeping.  Its
+steps/s is the transport's own limit for this protocol; the ratio runtime/bare is the target
+(≥ 0.7).  Runs alternate bare/runtime ``--reps`` times and the best of each is kept (the machine is
+shared; the best is the least disturbed).
+
+*Realtime*: 32 AVs (highway-32) at dt = 0.05 s for ``--rt-steps`` steps: deadline misses, the
+world's overruns, each agent's peak RSS and CPU time (sampled from /proc).
+
+*Messages*: measured messages per step (world-side count) and deliveries per step (sum of what the
+agents accepted) beside the paper's Table 1 (links × communication rate per step).
+
+The design is ``simple_design`` (local Kalman gains): speed does not depend on the gains, and the
+default design of a 32-AV scenario takes minutes to compute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import struct
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SCENARIOS = {"paper-fig1": 1000, "platoon-16": 400, "highway-32": 200}  # name -> lockstep steps
+
+
+# ----------------------------------------------------------------------------- bare processes
+
+def _bare_agent(a) -> int:
+    import zenoh
+
+    from itsobs_mesh.runtime.keys import Keys
+    from itsobs_mesh.runtime.session import Liveliness, make_config
+
+    zenoh.init_log_from_env_or("error")
+    keys = Keys(a.run)
+    ins = [x for x in a.ins.split(",") if x]
+    outs = [x for x in a.outs.split(",") if x]
+    cond = threading.Condition()
+    got: dict[int, set] = {}
+    sensors: set[int] = set()
+    stop = threading.Event()
+    pad = bytes(max(0, a.size - 4))
+
+    def on_msg(sample):
+        b = sample.payload.to_bytes()
+        k = struct.unpack_from("<I", b)[0]
+        who = str(sample.key_expr).split("/")[-2]
+        with cond:
+            got.setdefault(k, set()).add(who)
+            cond.notify_all()
+
+    def on_sensor(sample):
+        k = struct.unpack_from("<I", sample.payload.to_bytes())[0]
+        with cond:
+            sensors.add(k)
+            cond.notify_all()
+
+    def on_ctl(_sample):
+        stop.set()
+        with cond:
+            cond.notify_all()
+
+    with zenoh.open(make_config(a.listen, a.connect)) as s:
+        subs = [s.declare_subscriber(keys.sensor(a.id), on_sensor), s.declare_subscriber(keys.all_ctl, on_ctl)]
+        subs += [s.declare_subscriber(keys.msg(j), on_msg) for j in ins]
+        pub = s.declare_publisher(keys.msg(a.id))
+        live = Liveliness(s, keys)
+        tok = s.liveliness().declare_token(keys.alive("av", a.id))
+        if live.wait_for({("world", "world"), *(("av", j) for j in set(ins) | set(outs))}, 60.0):
+            return 1
+        ready = s.liveliness().declare_token(keys.alive("ready", a.id))
+        k = 1
+        while not stop.is_set():
+            with cond:
+                while k not in sensors and not stop.is_set():
+                    cond.wait(0.2)
+                sensors.discard(k)
+            if stop.is_set():
+                break
+            pub.put(struct.pack("<I", k) + pad)
+            with cond:
+                while not stop.is_set() and not set(ins) <= got.get(k, set()):
+                    cond.wait(0.2)
+                got.pop(k, None)
+            k += 1
+        ready.undeclare()
+        tok.undeclare()
+        live.close()
+        pub.undeclare()
+        for x in subs:
+            x.undeclare()
+    return 0
+
+
+def _bare_world(a) -> int:
+    import zenoh
+
+    from itsobs_mesh.runtime.keys import Keys
+    from itsobs_mesh.runtime.session import Liveliness, make_config
+
+    zenoh.init_log_from_env_or("error")
+    keys = Keys(a.run)
+    sizes = json.loads(a.sizes)  # {av: sensor payload size}
+    ids = list(sizes)
+    cond = threading.Condition()
+    count: dict[int, int] = {}
+
+    def on_msg(sample):
+        k = struct.unpack_from("<I", sample.payload.to_bytes())[0]
+        with cond:
+            count[k] = count.get(k, 0) + 1
+            cond.notify_all()
+
+    with zenoh.open(make_config(a.listen, a.connect)) as s:
+        sub = s.declare_subscriber(keys.all_msgs, on_msg)
+        pubs = {av: s.declare_publisher(keys.sensor(av)) for av in ids}
+        truth = s.declare_publisher(keys.truth)
+        live = Liveliness(s, keys)
+        tok = s.liveliness().declare_token(keys.alive("world", "world"))
+        if live.wait_for({("ready", av) for av in ids}, 120.0):
+            return 1
+        pads = {av: bytes(max(0, n - 4)) for av, n in sizes.items()}
+        tpad = bytes(max(0, a.truth_size - 4))
+        t0 = time.monotonic()
+        for k in range(1, a.steps + 1):
+            head = struct.pack("<I", k)
+            truth.put(head + tpad)
+            for av in ids:
+                pubs[av].put(head + pads[av])
+            with cond:
+                while count.get(k, 0) < len(ids):
+                    if not cond.wait(10.0):
+                        print(json.dumps({"error": f"stalled at step {k}"}), flush=True)
+                        return 1
+        wall = time.monotonic() - t0
+        print(json.dumps({"steps": a.steps, "wall_s": wall, "steps_per_s": a.steps / wall}), flush=True)
+        s.put(keys.ctl("stop"), b"stop")
+        time.sleep(0.2)
+        tok.undeclare()
+        live.close()
+        truth.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+        sub.undeclare()
+    return 0
+
+
+def _role_main(argv) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("role", choices=("agent", "world"))
+    p.add_argument("--run", required=True)
+    p.add_argument("--id", default="world")
+    p.add_argument("--ins", default="")
+    p.add_argument("--outs", default="")
+    p.add_argument("--size", type=int, default=0)
+    p.add_argument("--sizes", default="{}")
+    p.add_argument("--truth-size", type=int, default=0)
+    p.add_argument("--steps", type=int, default=0)
+    p.add_argument("--listen", action="append", default=[])
+    p.add_argument("--connect", action="append", default=[])
+    a = p.parse_args(argv)
+    return _bare_agent(a) if a.role == "agent" else _bare_world(a)
+
+
+# ----------------------------------------------------------------------------- bare round driver
+
+def message_sizes(scn, params):
+    """Payload sizes the codec produces for this scenario: AV message, sensor reading per AV, truth."""
+    import numpy as np
+
+    from itsobs_mesh.runtime import codec
+    from itsobs_mesh.world import World
+
+    w = World(scn, 0)
+    _, x, readings = w.step()
+    msg = {a: len(codec.encode_av_message(codec.AvMessage(1, a, np.zeros(params.dim), readings.get(a), time.time())))
+           for a in scn.av_ids}
+    sensor = {a: len(codec.encode_sensor(codec.SensorReading(1, a, 1000, readings.get(a), time.time(), 0.0)))
+              for a in scn.av_ids}
+    truth = len(codec.encode_truth(codec.Truth(1, x)))
+    return msg, sensor, truth
+
+
+def bare_round(path: Path, steps: int) -> dict:
+    import zenoh
+
+    from itsobs_mesh.design import simple_design
+    from itsobs_mesh.runtime.keys import Keys, new_run_id
+    from itsobs_mesh.runtime.launcher import _Children
+    from itsobs_mesh.runtime.session import free_ports, make_config
+    from itsobs_mesh.scenario import load_scenario
+    import tempfile
+
+    scn = load_scenario(path)
+    params = simple_design(scn).params(scn)
+    msg, sensor, truth = message_sizes(scn, params)
+    ids = scn.av_ids
+    ins = {a: [ids[j] for j in range(params.n) if j != i and params.hears[i, j]] for i, a in enumerate(ids)}
+    outs = {a: [ids[j] for j in range(params.n) if j != i and params.hears[j, i]] for i, a in enumerate(ids)}
+    run = new_run_id("bare")
+    ports = free_ports(2 + len(ids))
+    ep = [f"tcp/127.0.0.1:{p}" for p in ports]
+    me = [sys.executable, str(Path(__file__).resolve())]
+    workdir = Path(tempfile.mkdtemp(prefix="itsobs-bare-"))
+    children = _Children(workdir)
+
+    def net(i):
+        out = ["--listen", ep[i]]
+        for t in ep[:i]:
+            out += ["--connect", t]
+        return out
+
+    zenoh.init_log_from_env_or("error")
+    with zenoh.open(make_config([ep[0]], [])):
+        try:
+            world = children.spawn("world", [*me, "--bare-role", "world", "--run", run, "--sizes", json.dumps(sensor),
+                                             "--truth-size", str(truth), "--steps", str(steps), *net(1)])
+            for i, a in enumerate(ids, start=2):
+                children.spawn(f"av-{a}", [*me, "--bare-role", "agent", "--run", run, "--id", a, "--ins", ",".join(ins[a]),
+                                           "--outs", ",".join(outs[a]), "--size", str(msg[a]), *net(i)])
+            world.proc.wait(timeout=120 + steps)
+            children.wait_all(10.0)
+        finally:
+            children.shutdown(grace=2.0)
+    lines = [ln for ln in world.log_path.read_text().splitlines() if ln.startswith("{")]
+    out = json.loads(lines[-1]) if lines else {"error": world.tail()}
+    out["msg_bytes"] = max(msg.values())
+    return out
+
+
+# ----------------------------------------------------------------------------- measurements
+
+def runtime_lockstep(path: Path, steps: int) -> dict:
+    from itsobs_mesh.design import simple_design
+    from itsobs_mesh.runtime.launcher import run_scenario
+    from itsobs_mesh.scenario import load_scenario
+
+    scn = load_scenario(path)
+    res = run_scenario(path, steps=steps, design=simple_design(scn), run_timeout=60 + steps)
+    return res.summary
+
+
+class _Sampler(threading.Thread):
+    """Peak RSS and latest CPU time of each child, from /proc, every 0.5 s."""
+
+    def __init__(self):
+        super().__init__(daemon=True)
+        self.pids: dict[str, int] = {}
+        self.rss: dict[str, int] = {}
+        self.cpu: dict[str, float] = {}
+        self.stop = threading.Event()
+        self.tick = os.sysconf("SC_CLK_TCK")
+
+    def run(self):
+        while not self.stop.wait(0.5):
+            for name, pid in list(self.pids.items()):
+                try:
+                    st = Path(f"/proc/{pid}/status").read_text()
+                    rss = int(st.split("VmRSS:")[1].split()[0]) // 1024
+                    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    cpu = (int(f[11]) + int(f[12])) / self.tick
+                except (OSError, IndexError, ValueError):
+                    continue
+                self.rss[name] = max(self.rss.get(name, 0), rss)
+                self.cpu[name] = cpu
+
+
+def runtime_realtime(path: Path, steps: int) -> dict:
+    from itsobs_mesh.design import simple_design
+    from itsobs_mesh.runtime.launcher import run_scenario
+    from itsobs_mesh.scenario import load_scenario
+
+    scn = load_scenario(path)
+    sampler = _Sampler()
+    sampler.start()
+    t0 = {}
+
+    def ready(info):
+        sampler.pids.update(info["pids"])
+        t0["t"] = time.monotonic()
+
+    res = run_scenario(path, mode="realtime", steps=steps, design=simple_design(scn), on_ready=ready,
+                       run_timeout=120 + steps * scn.dt * 2)
+    sampler.stop.set()
+    s = res.summary
+    agents = [n for n in sampler.rss if n.startswith("av-")]
+    misses = {av: row["deadline_misses"] for av, row in s["per_av"].items()}
+    return {
+        "steps": s["steps"], "dt": s["dt"], "wall_s": s["wall_s"],
+        "deadline_misses_total": sum(v or 0 for v in misses.values()),
+        "deadline_misses_max_av": max(misses.items(), key=lambda kv: kv[1] or 0),
+        "late_total": sum(row["late"] or 0 for row in s["per_av"].values()),
+        "world_overruns": s["world_overruns"],
+        "agent_rss_mb_max": max(sampler.rss[n] for n in agents),
+        "agent_rss_mb_mean": sum(sampler.rss[n] for n in agents) / len(agents),
+        "world_rss_mb": sampler.rss.get("world"),
+        "agent_cpu_s_mean": sum(sampler.cpu[n] for n in agents) / len(agents),
+        "agent_cpu_pct_mean": 100 * sum(sampler.cpu[n] for n in agents) / len(agents) / s["wall_s"],
+        "world_cpu_s": sampler.cpu.get("world"),
+        "messages_per_step": s["messages_per_step"], "deliveries_per_step": s["deliveries_per_step"],
+        "arcs": s["arcs"], "n": s["n_avs"],
+    }
+
+
+def table1(n: int, arcs: int, measured_msgs: float, measured_deliv: float, diameter: int) -> str:
+    return (f"  Table 1 (links x rate per step), n = {n}: [26] n(n-1)x1 = {n * (n - 1)}; [27-29] 3n x1 = {3 * n}; "
+            f"[30,31] n x L, L > diameter {diameter}: > {n * diameter}; this work n x1 = {n}\n"
+            f"  measured: messages per step {measured_msgs:.2f} (= n), deliveries per step {measured_deliv:.2f} "
+            f"(arcs = {arcs})")
+
+
+def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "--bare-role":
+        return _role_main(argv[1:])
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", choices=("lockstep", "realtime"))
+    p.add_argument("--reps", type=int, default=2)
+    p.add_argument("--scale", type=float, default=1.0, help="multiply the lockstep step counts")
+    p.add_argument("--rt-steps", type=int, default=1200)
+    p.add_argument("--json", metavar="FILE", help="also write all numbers here")
+    a = p.parse_args(argv)
+    import networkx as nx
+
+    from itsobs_mesh.network import Network
+    from itsobs_mesh.scenario import load_scenario
+
+    out: dict = {}
+    if a.only in (None, "lockstep"):
+        print("Lockstep: runtime vs bare Zenoh round (same processes, mesh, subscriptions, message sizes, clock)")
+        for name, steps in SCENARIOS.items():
+            path = ROOT / "deploy" / "scenarios" / f"{name}.toml"
+            steps = max(20, int(steps * a.scale))
+            bare, rt = [], []
+            last = None
+            for _ in range(a.reps):
+                b = bare_round(path, steps)
+                if "steps_per_s" in b:
+                    bare.append(b["steps_per_s"])
+                last = runtime_lockstep(path, steps)
+                rt.append(last["steps_per_s"])
+            best_b, best_r = max(bare) if bare else float("nan"), max(rt)
+            scn = load_scenario(path)
+            net = Network.from_scenario(scn)
+            diam = nx.diameter(net.graph()) if net.is_strongly_connected() else -1
+            print(f"  {name:11s} n={len(scn.av_ids):2d} steps={steps:4d}: runtime {best_r:7.1f} steps/s, bare {best_b:7.1f} "
+                  f"steps/s, ratio {best_r / best_b:.2f} (target >= 0.7)   [all runtime {', '.join(f'{x:.1f}' for x in rt)}; "
+                  f"bare {', '.join(f'{x:.1f}' for x in bare)}; msg {b.get('msg_bytes')} B]")
+            print(table1(len(scn.av_ids), last["arcs"], last["messages_per_step"], last["deliveries_per_step"], diam))
+            out[name] = {"steps": steps, "runtime_steps_per_s": rt, "bare_steps_per_s": bare,
+                         "ratio": best_r / best_b, "messages_per_step": last["messages_per_step"],
+                         "deliveries_per_step": last["deliveries_per_step"], "arcs": last["arcs"]}
+    if a.only in (None, "realtime"):
+        path = ROOT / "deploy" / "scenarios" / "highway-32.toml"
+        print(f"Realtime: highway-32, dt = 0.05 s, {a.rt_steps} steps")
+        r = runtime_realtime(path, a.rt_steps)
+        print(f"  deadline misses {r['deadline_misses_total']} (worst AV {r['deadline_misses_max_av']}), late messages "
+              f"{r['late_total']}, world overruns {r['world_overruns']}, wall {r['wall_s']:.1f} s")
+        print(f"  agent RSS peak max {r['agent_rss_mb_max']} MB, mean {r['agent_rss_mb_mean']:.1f} MB (target <= 80); "
+              f"world {r['world_rss_mb']} MB")
+        print(f"  agent CPU mean {r['agent_cpu_s_mean']:.2f} s ({r['agent_cpu_pct_mean']:.1f} % of one core); "
+              f"world CPU {r['world_cpu_s']:.2f} s")
+        print(f"  messages per step {r['messages_per_step']:.2f} (n = {r['n']}), deliveries per step "
+              f"{r['deliveries_per_step']:.2f} (arcs = {r['arcs']})")
+        out["realtime"] = r
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
