@@ -438,8 +438,13 @@ class _IG:
         return H
 
 
+# Edmonds–Karp: our flows are truncated at κ (+ a few), so a handful of BFS augmentations
+# beat Dinic's level graphs (measured ~1.0 vs ~1.7 ms per flow at 1,000 AVs / 21k arcs).
+_FLOW_METHOD = "edmonds_karp"
+
+
 def _flow(M: sp.csr_matrix, s: int, t: int) -> tuple[int, Any]:
-    res = maximum_flow(M, s, t, method="dinic")
+    res = maximum_flow(M, s, t, method=_FLOW_METHOD)
     return int(res.flow_value), res
 
 
@@ -1637,7 +1642,8 @@ def _bound(g: _IG, k: int, ext: "_Ext") -> LowerBound:
 
 
 def _split_off(
-    ext: _Ext, cands: _Cands, pos: np.ndarray, added: list[tuple[int, int]], max_tries: int = 40
+    ext: _Ext, cands: _Cands, pos: np.ndarray, added: list[tuple[int, int]], max_tries: int = 40,
+    verified: set[tuple[int, int]] | None = None,
 ) -> tuple[int, int]:
     """Split off pairs of s-arcs into links, each checked admissible by min cut (Lovász / Mader).
 
@@ -1718,21 +1724,22 @@ def _split_off(
                 tried.add(v)
                 if len(tried) > max_tries:
                     break
-                ext.m_out[u] -= 1
-                ext.m_out[v] -= 1
-                ext.add_link(u, v)
-                if int(ext.m_out.sum()) >= k:
-                    val, _ = ext.flow({u: big(), v: big()}, {n: big()})
-                    ok = val >= k
+                # admissible iff every X ⊇ {u, v} has d(X) ≥ k + 2 before the split (it loses 2);
+                # tested before touching the graph, truncated at k + 2
+                if int(ext.m_out.sum()) - 2 >= k:
+                    val, _ = ext.flow({u: big(), v: big()}, {n: k + 2})
+                    ok = val >= k + 2
                 else:
                     ok = endgame_ok()
                 if ok:
+                    ext.m_out[u] -= 1
+                    ext.m_out[v] -= 1
+                    ext.add_link(u, v)
                     added.append((u, v))
+                    if verified is not None and int(ext.m_out.sum()) >= k:
+                        verified.add((u, v))
                     done = True
                     break
-                ext.m_out[u] += 1
-                ext.m_out[v] += 1
-                ext.remove_link(u, v)
             if not done:
                 ext.m_out[u] -= 1
                 ext.sync()
@@ -1766,24 +1773,24 @@ def _split_off(
             tried.add(u)
             if len(tried) > max_tries:
                 break
-            ext.m_in[u] -= 1
-            ext.m_out[v] -= 1
-            ext.add_link(u, v)
-            if int(ext.m_out.sum()) >= k and int(ext.m_in.sum()) >= k:
-                val, _ = ext.flow({n: big()}, {u: big(), v: big()})
-                ok = val >= k
+            # admissible iff every X ⊇ {u, v} has ρ(X), δ(X) ≥ k + 1 before the split (both lose 1)
+            if int(ext.m_out.sum()) - 1 >= k and int(ext.m_in.sum()) - 1 >= k:
+                val, _ = ext.flow({n: k + 1}, {u: big(), v: big()})
+                ok = val >= k + 1
                 if ok:
-                    val, _ = ext.flow({u: big(), v: big()}, {n: big()})
-                    ok = val >= k
+                    val, _ = ext.flow({u: big(), v: big()}, {n: k + 1})
+                    ok = val >= k + 1
             else:
                 ok = endgame_ok()
             if ok:
+                ext.m_in[u] -= 1
+                ext.m_out[v] -= 1
+                ext.add_link(u, v)
                 added.append((u, v))
+                if verified is not None and int(ext.m_out.sum()) >= k and int(ext.m_in.sum()) >= k:
+                    verified.add((u, v))
                 done = True
                 break
-            ext.m_in[u] += 1
-            ext.m_out[v] += 1
-            ext.remove_link(u, v)
         if not done:
             ext.m_out[v] -= 1
             ext.sync()
@@ -2028,8 +2035,9 @@ def _augment_attempt(g, kappa, cands, pos, added, methods, rounds, nodes, prune,
         ext.g = g
         ext._build()
     stuck = 0
+    verified: set[tuple[int, int]] = set()
     if not use_nx and ext is not None and int(ext.m_out.sum() + ext.m_in.sum()) > 0:
-        stuck, _unchecked = _split_off(ext, cands, pos, added)
+        stuck, _unchecked = _split_off(ext, cands, pos, added, verified=verified)
         methods.append("frank-splitting-off")
         rounds = 1
     if stuck:
@@ -2039,7 +2047,11 @@ def _augment_attempt(g, kappa, cands, pos, added, methods, rounds, nodes, prune,
         methods.append("separator-linking")
     if prune and len(added) > bound:
         before = len(added)
-        added = _prune(g, kappa, cands, added, nodes)
+        # links from verified admissible splits are (almost always) needed; trying each costs a
+        # flow and a rebuild, so only the unverified ones (endgame, pending ends, repairs) are tried
+        keep = [e for e in added if e in verified and not nodes]
+        rest = [e for e in added if not (e in verified and not nodes)]
+        added = keep + _prune(g, kappa, cands, rest, nodes)
         if len(added) < before:
             methods.append(f"pruned({before - len(added)})")
     return g, added, methods, rounds
