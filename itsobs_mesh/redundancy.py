@@ -2028,8 +2028,10 @@ def _prune(g: _IG, k: int, cands: _Cands, added: list[tuple[int, int]], nodes: b
     return [e for i, e in enumerate(keep) if i not in dropped]
 
 
-def _augment_attempt(g, kappa, cands, pos, added, methods, rounds, nodes, prune, bound, ext_new, ext_given, use_nx):
-    """One run of splitting-off + repair + node fixes + pruning on ``g`` (modified in place)."""
+def _augment_attempt(g, kappa, cands, pos, added, methods, rounds, nodes, prune, bound, ext_new, ext_given, use_nx,
+                     complete=False):
+    """One run of splitting-off + node fixes + pruning on ``g`` (modified in place); with
+    ``complete`` it also verifies and repairs, so that attempts can be compared fairly."""
     ext = ext_given if ext_given is not None else ext_new
     if ext is not None and ext.g is not g:
         ext.g = g
@@ -2054,6 +2056,11 @@ def _augment_attempt(g, kappa, cands, pos, added, methods, rounds, nodes, prune,
         added = keep + _prune(g, kappa, cands, rest, nodes)
         if len(added) < before:
             methods.append(f"pruned({before - len(added)})")
+    if complete and not _is_k_link(g, kappa):
+        rounds += _link_augment(g, kappa, cands, ([], []), added)
+        methods.append("deficiency-pairing(endgame repair)")
+    if complete and nodes and not _is_k_node(g, kappa):
+        rounds += _node_augment(g, kappa, cands, added)
     return g, added, methods, rounds
 
 
@@ -2165,7 +2172,7 @@ def augment(
         cw.g = gw
         cand = _augment_attempt(gw, kappa, cw, pos, list(base), list(methods), rounds, nodes, prune, lb.value,
                                 None if attempt == 0 else _minimal_extension(g_in.copy(), kappa, pos, shuffle=seed + attempt),
-                                ext if attempt == 0 else None, use_nx)
+                                ext if attempt == 0 else None, use_nx, complete=attempts > 1)
         key = (len(cand[1]), float(sum(cw.cost(i, j) for i, j in cand[1])))
         if best is None or key < best[0]:
             best = (key, cand, cw)
