@@ -194,25 +194,19 @@ def test_tls_is_required_and_verified(secured, tmp_path):
     _refused(security.secured_client([ep], cred, other_ca.ca_cert))
 
 
-def test_agent_may_publish_only_its_own_av_keys(secured):
+@pytest.mark.parametrize("user, forbidden, allowed", [
+    ("av-a", ["itsobs/r1/av/b/msg", "itsobs/r1/world/truth"], "itsobs/r1/av/a/msg"),   # only its own AV keys
+    ("world", ["itsobs/r1/av/a/msg"], "itsobs/r1/world/truth"),                         # only world keys
+])
+def test_a_process_may_publish_only_under_its_own_keys(secured, user, forbidden, allowed):
     dep, _, _ = secured
-    with session(_client(dep, "reader")) as rd, session(_client(dep, "av-a")) as a:
+    with session(_client(dep, "reader")) as rd, session(_client(dep, user)) as s:
         with subscribed(rd, "itsobs/r1/**") as inbox:
-            a.put("itsobs/r1/av/b/msg", b"spoofed")
-            a.put("itsobs/r1/world/truth", b"spoofed")
-            a.put("itsobs/r1/av/a/msg", b"marker")
-            inbox.wait("itsobs/r1/av/a/msg", b"marker")
-            assert inbox.keys() == {"itsobs/r1/av/a/msg"}
-
-
-def test_world_publishes_only_world_keys(secured):
-    dep, _, _ = secured
-    with session(_client(dep, "reader")) as rd, session(_client(dep, "world")) as w:
-        with subscribed(rd, "itsobs/r1/**") as inbox:
-            w.put("itsobs/r1/av/a/msg", b"spoofed")
-            w.put("itsobs/r1/world/truth", b"marker")
-            inbox.wait("itsobs/r1/world/truth", b"marker")
-            assert inbox.keys() == {"itsobs/r1/world/truth"}
+            for key in forbidden:
+                s.put(key, b"spoofed")
+            s.put(allowed, b"marker")
+            inbox.wait(allowed, b"marker")
+            assert inbox.keys() == {allowed}
 
 
 def test_ctl_needs_the_ctl_credential(secured):

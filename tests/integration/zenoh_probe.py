@@ -28,6 +28,18 @@ from pathlib import Path
 PERIOD_S = 0.05
 
 
+def reap(proc: subprocess.Popen, timeout: float = 5.0) -> int:
+    """Stop ``proc`` if it still runs: SIGTERM, then SIGKILL after ``timeout``; always waits."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
+    return proc.returncode
+
+
 def _serve(config: str, run: str, name: str, watch: bool = False) -> int:
     import zenoh
 
@@ -144,12 +156,7 @@ class Probe:
             try:
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:
-                self.proc.terminate()
-                try:
-                    self.proc.wait(timeout)
-                except subprocess.TimeoutExpired:
-                    self.proc.kill()
-                    self.proc.wait(timeout)
+                reap(self.proc, timeout)
         self._reader.join(timeout)
         self.proc.stdout.close()
         return self.proc.returncode
@@ -206,14 +213,7 @@ class RouterProcess:
         return "".join(out)
 
     def stop(self, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout)
-        return self.proc.returncode
+        return reap(self.proc, timeout)
 
     def __enter__(self) -> "RouterProcess":
         return self
@@ -245,10 +245,4 @@ class ModuleProcess:
             raise AssertionError(f"{self.module} still running after {timeout} s: {self.output()}") from None
 
     def close(self, timeout: float = 5.0) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout)
+        reap(self.proc, timeout)
