@@ -429,3 +429,23 @@ def test_optimal_augmentation_costs_and_infeasible():
     assert o.added_links in ((("a", "d"),), (("d", "a"),)) and o.total_cost == 1.0
     with pytest.raises(R.AugmentationInfeasible, match="'a'"):
         R.optimal_augmentation(P, 2, candidates=[("b", "d")])
+
+
+def test_cli_augment_scenario_with_weight_table_switches_to_random(scenario_path):
+    from itsobs_mesh.cli import augment_scenario
+    from itsobs_mesh.scenario import parse_scenario, scenario_to_toml
+
+    src = scenario_path("paper-fig1")
+    if not src.exists():
+        pytest.skip("paper-fig1 scenario not shipped")
+    text = src.read_text().replace(
+        'weights = "random"',
+        'weights = { a = { a = 0.4, b = 0.3, c = 0.3 }, b = { b = 0.4, a = 0.3, c = 0.3 }, '
+        'c = { c = 0.25, a = 0.25, b = 0.25, d = 0.25 }, d = { d = 0.5, c = 0.5 } }',
+    )
+    s = parse_scenario(text, "fig1-table")
+    res, new, notes = augment_scenario(s, 2)
+    assert res.n_added == 1 and new.network.weights == "random" and notes
+    back = parse_scenario(scenario_to_toml(new), "round-trip")
+    assert back.network.links == s.network.links + tuple(tuple(e) for e in res.added_links)
+    assert back.name == "paper-fig1-k2"
