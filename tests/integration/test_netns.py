@@ -7,9 +7,10 @@ between them crosses the router.  Processes on the hosts join as Zenoh clients w
 
 * Bare Zenoh: cutting H1's link must be seen by H2 as H1's liveliness token going away well
   inside the 10 s Zenoh default lease, and restoring it brings H1 back without restarting anything.
-* Real agents of ``paper-fig1.toml`` (world in R, AVs a, b on H1, c, d on H2): a lockstep run gives
-  the very estimates of the single-process ``simulate``; cutting H2 in a realtime run is seen as
-  AVs c and d failing (their tokens vanish, the world goes on with a and b).
+* Real agents of ``paper-fig1.toml`` (world in R, AVs a, b on H1, c, d on H2) in the secured layout
+  (TLS, one credential per process, ACL on the router): a lockstep run gives the very estimates
+  of the single-process ``simulate``; cutting H2 in a realtime run is seen as AVs c and d failing
+  (their tokens vanish, the world goes on with a and b).
 
 Needs root and iproute2.  Skips when namespaces are unavailable, unless ``ITSOBS_REQUIRE_NETNS=1``
 (CI), where that is a failure.
@@ -182,26 +183,46 @@ def test_traffic_through_router_link_cut_and_heal(three_hosts, tmp_path):
 
 
 class Fig1AcrossHosts:
-    """Router and world in R, AVs a, b on H1 and c, d on H2, all clients of the router."""
+    """Router and world in R, AVs a, b on H1 and c, d on H2, all clients of the router.
+
+    ``secured``: the multi-host layout of deploy/multi-host.md with security on — a kit from
+    ``security.init_deployment`` (CA, router certificate naming the router's three addresses,
+    one credential per process), TLS-only router enforcing the ACL, each process with its own
+    client config.  Otherwise plain TCP with ``client_via_routers``."""
 
     HOST_OF = {"a": 0, "b": 0, "c": 1, "d": 1}
 
-    def __init__(self, hosts: Hosts, tmp_path: Path, run: str, world_args: list[str]) -> None:
+    def __init__(self, hosts: Hosts, tmp_path: Path, run: str, world_args: list[str], secured: bool = False) -> None:
         self.hosts, self.run = hosts, run
         self.result = tmp_path / "result.json"
-        local = _client_config(tmp_path, "world", "127.0.0.1")      # R's own loopback
-        self.configs = [_client_config(tmp_path, f"h{i + 1}", hosts.router_addr[i]) for i in range(2)]
+        addr = {"world": "127.0.0.1", "reader": "127.0.0.1"}          # R's own loopback
+        addr.update({av: hosts.router_addr[h] for av, h in self.HOST_OF.items()})
+        if secured:
+            kit = security.init_deployment(tmp_path / "kit", load_scenario(FIG1).av_ids,
+                                           [*hosts.router_addr, "127.0.0.1"], port=ROUTER_PORT)
+            router_args = ["--config", str(kit.router_config)]
+
+            def config(name: str) -> Path:
+                user = name if name in ("world", "reader") else security.av_user(name)
+                conf = security.secured_client([f"tls/{addr[name]}:{ROUTER_PORT}"], kit.credentials[user],
+                                               kit.pki.ca_cert)
+                return security.write_json5(tmp_path / f"{user}.json5", conf)
+        else:
+            router_args = ["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"]
+
+            def config(name: str) -> Path:
+                return _client_config(tmp_path, name, addr[name])
+        self.config = config
         self.procs: list[ModuleProcess] = []
-        self.router = RouterProcess(["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"],
-                                    prefix=hosts.exec_prefix(hosts.router_ns))
+        self.router = RouterProcess(router_args, prefix=hosts.exec_prefix(hosts.router_ns))
         try:
             self.agents = {}
             for av, h in self.HOST_OF.items():
                 self.agents[av] = self._spawn(
                     "itsobs_mesh.runtime.agent", hosts.host_ns[h],
-                    ["--scenario", str(FIG1), "--id", av, "--run", run, "--zenoh-config", str(self.configs[h])])
+                    ["--scenario", str(FIG1), "--id", av, "--run", run, "--zenoh-config", str(config(av))])
             self.world = self._spawn("itsobs_mesh.runtime.world", hosts.router_ns,
-                                     ["--scenario", str(FIG1), "--run", run, "--zenoh-config", str(local),
+                                     ["--scenario", str(FIG1), "--run", run, "--zenoh-config", str(config("world")),
                                       "--result", str(self.result), *world_args])
         except BaseException:
             self.close()
@@ -222,8 +243,10 @@ class Fig1AcrossHosts:
 
 
 def test_paper_fig1_across_hosts_equals_single_host(three_hosts, tmp_path):
+    """The secured multi-host layout (TLS, a credential per process, ACL on the router)."""
     steps = 200
-    run = Fig1AcrossHosts(three_hosts, tmp_path, f"fig1{secrets.token_hex(3)}", ["--steps", str(steps)])
+    run = Fig1AcrossHosts(three_hosts, tmp_path, f"fig1{secrets.token_hex(3)}", ["--steps", str(steps)],
+                          secured=True)
     try:
         assert run.world.wait(180) == 0, run.world.output()
         for av, p in run.agents.items():
@@ -238,7 +261,8 @@ def test_paper_fig1_across_hosts_equals_single_host(three_hosts, tmp_path):
     ref = simulate(load_scenario(FIG1), steps=steps)
     assert got.shape == ref.estimates.shape and not np.isnan(got).any()
     diff = float(np.max(np.abs(got - ref.estimates)))
-    print(f"\nnetns fig1: {steps} lockstep steps across 3 namespaces, max |x̂ - x̂_simulate| = {diff:.3g}")
+    print(f"\nnetns fig1 (secured): {steps} lockstep steps across 3 namespaces, "
+          f"max |x̂ - x̂_simulate| = {diff:.3g}")
     assert diff <= 1e-9
 
 
@@ -246,11 +270,10 @@ def test_cutting_a_host_is_seen_as_its_avs_failing(three_hosts, tmp_path):
     hosts = three_hosts
     steps = 200                                        # realtime, dt = 0.05 s: 10 s of run
     run_id = f"cut{secrets.token_hex(3)}"
-    run = Fig1AcrossHosts(hosts, tmp_path, run_id, ["--steps", str(steps), "--mode", "realtime"])
+    run = Fig1AcrossHosts(hosts, tmp_path, run_id, ["--steps", str(steps), "--mode", "realtime"], secured=True)
     watch = None
     try:
-        watch = Probe(_client_config(tmp_path, "watch", "127.0.0.1"), run_id, "watch",
-                      hosts.exec_prefix(hosts.router_ns), watch=True)
+        watch = Probe(run.config("reader"), run_id, "watch", hosts.exec_prefix(hosts.router_ns), watch=True)
         watch.wait_for(_msg_from("c"), 120)              # the run is going (startup: design, imports)
         watch.wait_for(_msg_from("a"), 5)
         time.sleep(1.0)
