@@ -11,7 +11,8 @@ configured with it).  Once ready the router prints one line to stdout::
 
     itsobs-mesh router <zid> listening on tcp/127.0.0.1:7447 [...]
 
-so scripts and tests can wait for it.  It exits 0 after a clean close on SIGINT/SIGTERM.
+so scripts and tests can wait for it (Zenoh's own log lines, when ``RUST_LOG`` enables them, go to
+stdout too).  It exits 0 after a clean close on SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -86,15 +87,14 @@ def router_dict(listen: Sequence[str] = (DEFAULT_LISTEN,), connect: Sequence[str
 
 
 def router_config(listen: Sequence[str] | None = None, config_file: str | Path | None = None,
-                  connect: Sequence[str] = (), overrides: Mapping[str, Any] | None = None) -> zenoh.Config:
+                  connect: Sequence[str] = ()) -> zenoh.Config:
     """Build the Zenoh config of a router.
 
     Without ``config_file``: :func:`router_dict` with ``listen`` (default ``tcp/127.0.0.1:7447``).
     With ``config_file`` (JSON5, e.g. ``deploy/zenoh/router.json5``): the file is used as is,
     except that ``mode`` is forced to ``"router"`` (a file that says ``peer``/``client`` is an
     error), multicast scouting is turned off unless the file sets it, and ``listen``/``connect``
-    given here replace the file's.  ``overrides`` maps Zenoh config paths (``a/b/c``) to values
-    and is applied last (tests use it for unique ports).
+    given here replace the file's.
     """
     if config_file is None:
         conf = zenoh.Config.from_json5(json.dumps(router_dict(listen or (DEFAULT_LISTEN,), connect)))
@@ -117,8 +117,6 @@ def router_config(listen: Sequence[str] | None = None, config_file: str | Path |
             _insert(conf, "listen/endpoints", [check_endpoint(e, what="--listen") for e in listen], path)
         if connect:
             _insert(conf, "connect/endpoints", [check_endpoint(e, what="--connect") for e in connect], path)
-    for key, value in (overrides or {}).items():
-        _insert(conf, key, value, config_file)
     return conf
 
 
