@@ -499,6 +499,23 @@ def _cmd_status(args) -> int:
     return run_status(args)
 
 
+# ---------------------------------------------------------------------- router
+
+
+def _add_router(sub) -> None:
+    # the router's own parser (runtime/router.py) owns its flags; it is built only when the command runs,
+    # so that building this parser never imports Zenoh
+    # (main() hands `router …` straight to it; this entry is for the command list in --help)
+    sub.add_parser("router", add_help=False,
+                   help="run a Zenoh router (multi-host deployments): [--listen tcp/IP:PORT] [--config FILE] [--connect EP]")
+
+
+def _cmd_router(argv: list[str]) -> int:
+    from itsobs_mesh.runtime import router
+
+    return router.main(argv)
+
+
 # ---------------------------------------------------------------------- main
 
 
@@ -518,10 +535,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_view(sub)
     _add_report(sub)
     _add_recording(sub)
+    _add_router(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["router"]:
+        return _cmd_router(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
