@@ -78,7 +78,7 @@ def _bare_agent(a) -> int:
         with cond:
             cond.notify_all()
 
-    with zenoh.open(make_config(a.listen, a.connect)) as s:
+    with zenoh.open(make_config(a.listen, a.connect, a.zenoh_config)) as s:
         subs = [s.declare_subscriber(keys.sensor(a.id), on_sensor), s.declare_subscriber(keys.all_ctl, on_ctl)]
         subs += [s.declare_subscriber(keys.msg(j), on_msg) for j in ins]
         pub = s.declare_publisher(keys.msg(a.id))
@@ -129,7 +129,7 @@ def _bare_world(a) -> int:
             count[k] = count.get(k, 0) + 1
             cond.notify_all()
 
-    with zenoh.open(make_config(a.listen, a.connect)) as s:
+    with zenoh.open(make_config(a.listen, a.connect, a.zenoh_config)) as s:
         sub = s.declare_subscriber(keys.all_msgs, on_msg)
         pubs = {av: s.declare_publisher(keys.sensor(av)) for av in ids}
         truth = s.declare_publisher(keys.truth)
@@ -176,6 +176,7 @@ def _role_main(argv) -> int:
     p.add_argument("--steps", type=int, default=0)
     p.add_argument("--listen", action="append", default=[])
     p.add_argument("--connect", action="append", default=[])
+    p.add_argument("--zenoh-config", default=None)
     a = p.parse_args(argv)
     return _bare_agent(a) if a.role == "agent" else _bare_world(a)
 
@@ -199,13 +200,13 @@ def message_sizes(scn, params):
     return msg, sensor, truth
 
 
-def bare_round(path: Path, steps: int) -> dict:
+def bare_round(path: Path, steps: int, topology: str = "mesh") -> dict:
     import zenoh
 
     from itsobs_mesh.design import simple_design
     from itsobs_mesh.runtime.keys import Keys, new_run_id
     from itsobs_mesh.runtime.launcher import _Children
-    from itsobs_mesh.runtime.session import free_ports, make_config
+    from itsobs_mesh.runtime.session import default_config, free_ports, make_config
     from itsobs_mesh.scenario import load_scenario
     import tempfile
 
@@ -222,14 +223,19 @@ def bare_round(path: Path, steps: int) -> dict:
     workdir = Path(tempfile.mkdtemp(prefix="itsobs-bare-"))
     children = _Children(workdir)
 
+    client = workdir / "client.json5"
+    client.write_text(json.dumps(default_config(connect=[ep[0]], mode="client")))
+
     def net(i):
+        if topology == "router":
+            return ["--zenoh-config", str(client)]
         out = ["--listen", ep[i]]
         for t in ep[:i]:
             out += ["--connect", t]
         return out
 
     zenoh.init_log_from_env_or("error")
-    with zenoh.open(make_config([ep[0]], [])):
+    with zenoh.open(make_config([ep[0]], [], mode="router" if topology == "router" else "peer")):
         try:
             world = children.spawn("world", [*me, "--bare-role", "world", "--run", run, "--sizes", json.dumps(sensor),
                                              "--truth-size", str(truth), "--steps", str(steps), *net(1)])
@@ -248,13 +254,13 @@ def bare_round(path: Path, steps: int) -> dict:
 
 # ----------------------------------------------------------------------------- measurements
 
-def runtime_lockstep(path: Path, steps: int) -> dict:
+def runtime_lockstep(path: Path, steps: int, topology: str = "mesh") -> dict:
     from itsobs_mesh.design import simple_design
     from itsobs_mesh.runtime.launcher import run_scenario
     from itsobs_mesh.scenario import load_scenario
 
     scn = load_scenario(path)
-    res = run_scenario(path, steps=steps, design=simple_design(scn), run_timeout=60 + steps)
+    res = run_scenario(path, steps=steps, design=simple_design(scn), run_timeout=60 + steps, topology=topology)
     return res.summary
 
 

@@ -59,6 +59,7 @@ if TYPE_CHECKING:  # imported lazily: an agent started by the launcher never loa
 
 log = logging.getLogger("itsobs_mesh.agent")
 
+OWNER_GRACE_S = 3.0  # the world's or launcher's token must stay away this long before the agent leaves
 LOCKSTEP_AHEAD = 2  # a neighbour may be at most this many steps ahead of our last completed step
 REALTIME_AHEAD = 50  # in realtime a slow agent may lag the others by this many steps
 STALE_KEEP = 4  # realtime: how many finished steps' late messages are recognised as "late"
@@ -255,15 +256,20 @@ class Agent:
             self.on_control(c)
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
-        if not alive:
-            if role == "world" and self.started:
-                self.exit_reason = "the world's liveliness token went away"
-                self.stop.set()
-            elif role == "launcher" and ident == self.launcher:
-                self.exit_reason = "the launcher's liveliness token went away"
-                self.stop.set()
+        if not alive and ((role == "world" and self.started) or (role == "launcher" and ident == self.launcher)):
+            # a link can drop and come back (lease on a starved machine): leave only if it stays gone
+            t = threading.Timer(OWNER_GRACE_S, self._owner_check, args=(role, ident))
+            t.daemon = True
+            t.start()
         with self.inbox.cond:
             self.inbox.cond.notify_all()
+
+    def _owner_check(self, role: str, ident: str) -> None:
+        if self.live is not None and not self.live.is_alive(role, ident) and not self.stop.is_set():
+            self.exit_reason = f"the {role}'s liveliness token went away (for {OWNER_GRACE_S:g} s)"
+            self.stop.set()
+            with self.inbox.cond:
+                self.inbox.cond.notify_all()
 
     def _on_status(self, query) -> None:
         try:

@@ -3,14 +3,24 @@
 ``python -m itsobs_mesh.runtime.launcher SCENARIO [--mode lockstep|realtime] [--steps N] [--json]``
 (wired as ``itsobs-mesh run``).  :func:`run_scenario` is the library entry point.
 
-Topology: a router-less full mesh on loopback.  The launcher listens on its own port; each child
-listens on its own port and connects to the launcher's and every earlier child's, with multicast
-scouting off (DESIGN.md §6).  Why not one router process: with a router every AV message crosses
-two links and a third process on a 2-core machine, and the router is a single point of failure
-in fault experiments; in the mesh an AV message to a neighbour is one direct hop and killing any
-process leaves the others connected.  A user who wants routers (several hosts, secured runs:
-issue 8) passes ``--zenoh-config FILE`` and/or ``--connect ENDPOINT``, which replace the
-loopback defaults of every process.
+Topology (``topology=``, ``--topology``), both on loopback with explicit endpoints and multicast
+scouting off (DESIGN.md §6):
+
+* ``router`` (default): the launcher's own session is a Zenoh router listening on one port; the
+  world and the agents are clients of it.  33 links for 32 AVs, every message two hops.
+* ``mesh``: router-less; every process is a peer listening on its own port and connecting to the
+  launcher's and every earlier child's port (plus Zenoh's gossip), every message one hop.
+
+Why router by default — measured here (2 loaded cores, bare Zenoh round of the same protocol):
+at 32 AVs the router star ran 52 steps/s against the mesh's 26 (the mesh's 528 links, their
+keep-alives and gossip cost more than the extra hop), and forming a 33-peer mesh raced: duplicate
+simultaneous connects closed transports, liveliness tokens flickered and agents lost the world
+("Undefined face context" errors from Zenoh).  The mesh wins for a few AVs (4 AVs: 760 vs 450
+steps/s bare) and has no central process; choose it with ``--topology mesh``.  With a router,
+``status`` and agents started by hand need only the launcher's endpoint.  Killing an AV (issue 6)
+never touches the router; the launcher is the run's owner anyway (children leave when its token
+goes).  A user who wants other routers (several hosts, secured runs: issue 8) passes
+``--zenoh-config FILE`` and/or ``--connect ENDPOINT``, which replace these defaults in every process.
 
 Life cycle: spawn (each child in its own session/process group, stdout+stderr to a log file in a
 private temp dir) → wait until every liveliness token (world, AVs, extras) is present → ``ctl/start``
@@ -45,9 +55,10 @@ from itsobs_mesh.scenario import Scenario, load_scenario
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent import AgentSetup, load_params, setup_logging
 from itsobs_mesh.runtime.keys import Keys, new_run_id
-from itsobs_mesh.runtime.session import Liveliness, free_ports, make_config, open_session
+from itsobs_mesh.runtime.session import Liveliness, default_config, free_ports, make_config, open_session
 
 MODES = ("lockstep", "realtime")
+TOPOLOGIES = ("mesh", "router")
 
 
 class RunError(RuntimeError):
@@ -58,9 +69,10 @@ class RunError(RuntimeError):
 class ExtraProcess:
     """A further process of the run (e.g. issue 7's recorder).
 
-    ``argv`` items are formatted with ``{python}``, ``{run}``, ``{scenario}``, ``{listen}`` (its own
-    endpoint) and ``{connect}``; an item equal to ``"{connect...}"`` expands to one
-    ``--connect ENDPOINT`` pair per endpoint it should connect to.  If ``token`` = (role, id) is
+    ``argv`` items are formatted with ``{python}``, ``{run}``, ``{scenario}``, ``{listen}`` (a free
+    endpoint it may listen on) and ``{connect}`` (comma-separated endpoints to connect to: the
+    launcher's router, or in a mesh every earlier process); an item equal to ``"{connect...}"``
+    expands to one ``--connect ENDPOINT`` pair per such endpoint.  If ``token`` = (role, id) is
     given, the run starts only once that liveliness token is present.  A non-zero exit of an extra
     process ends the run as a crash; a zero exit is fine (a one-shot tool).
     """
@@ -195,6 +207,7 @@ def run_scenario(
     stall_timeout: float = 10.0,
     keep_logs: bool = False,
     on_ready: Callable[[dict], None] | None = None,
+    topology: str = "router",
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
 
@@ -208,6 +221,8 @@ def run_scenario(
 
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: expected one of {', '.join(MODES)}")
+    if topology not in TOPOLOGIES:
+        raise ValueError(f"topology {topology!r}: expected one of {', '.join(TOPOLOGIES)}")
     path = Path(scenario)
     scn = load_scenario(path)
     steps = scn.steps if steps is None else steps
@@ -237,9 +252,14 @@ def run_scenario(
     if zenoh_config is not None:
         common += ["--zenoh-config", str(zenoh_config)]
 
+    client_file = workdir / "client.json5"
+    if topology == "router" and zenoh_config is None and not connect:
+        client_file.write_text(json.dumps(default_config(connect=[ep[0]], mode="client")))
+        common += ["--zenoh-config", str(client_file)]
+
     def net_args(i: int) -> list[str]:
         """Child i (1-based in ``ep``) listens on its own port and connects to all earlier ones."""
-        if zenoh_config is not None and not connect:
+        if (zenoh_config is not None or topology == "router") and not connect:
             return []  # the config file says how to connect
         targets = list(connect) if connect else ep[:i]
         out = [] if connect else ["--listen", ep[i]]
@@ -251,7 +271,7 @@ def run_scenario(
     if zenoh_config is not None:
         conf = make_config((), connect, zenoh_config)
     else:
-        conf = make_config([ep[0]], connect)
+        conf = make_config([ep[0]], connect, mode="router" if topology == "router" else "peer")
     if progress is True:
         tty = sys.stderr.isatty()
 
@@ -293,15 +313,14 @@ def run_scenario(
                                            "--stall-timeout", str(stall_timeout),
                                            "--join-timeout", str(join_timeout + 30.0), *common, *net_args(i)])
             for i, e in enumerate(extra, start=2 + len(spawned)):
-                na = net_args(i)
-                conn = [x for pair in zip(na[::2], na[1::2]) if pair[0] == "--connect" for x in pair]
+                targets = list(connect) or (ep[:i] if topology == "mesh" else [ep[0]])
                 argv = []
                 for item in e.argv:
                     if item == "{connect...}":
-                        argv += conn
+                        argv += [x for t in targets for x in ("--connect", t)]
                     else:
                         argv.append(item.format(python=_python(), run=run_id, scenario=str(path),
-                                                listen=ep[i], connect=",".join(ep[:i])))
+                                                listen=ep[i], connect=",".join(targets)))
                 children.spawn(e.name, argv)
             for a in external:
                 print(f"itsobs-mesh run: waiting for AV {a}: start it with\n  {_python()} -m itsobs_mesh.runtime.agent "
@@ -514,6 +533,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="endpoint every process connects to instead of the loopback mesh (e.g. a router), repeatable")
     p.add_argument("--external", default="", metavar="IDS",
                    help="comma-separated AV ids not spawned here: started by hand with `agent --connect`")
+    p.add_argument("--topology", choices=TOPOLOGIES, default="router",
+                   help="router: the launcher routes, every process is its client (default); mesh: peer-to-peer")
     p.add_argument("--join-timeout", type=float, default=60.0)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -537,7 +558,7 @@ def run_command(args: argparse.Namespace) -> int:
         res = run_scenario(args.scenario, mode=args.mode, steps=args.steps, seed=args.seed, run_id=args.run_id,
                            design=args.design, zenoh_config=args.zenoh_config, connect=args.connect,
                            external=[a for a in args.external.split(",") if a], progress=True,
-                           join_timeout=args.join_timeout)
+                           join_timeout=args.join_timeout, topology=getattr(args, "topology", "router"))
     except KeyboardInterrupt:
         print("\nitsobs-mesh run: interrupted, every process stopped", file=sys.stderr)
         return 130

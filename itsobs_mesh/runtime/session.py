@@ -6,11 +6,10 @@ paused peer is noticed in about a second — DESIGN.md §6), how ``--zenoh-confi
 ``--connect``/``--listen`` override it, and :class:`Liveliness`, a thread-safe view of which
 tokens of a run are present.
 
-Topology chosen by the launcher (see ``launcher.py``): a router-less full mesh on loopback. Each
-process listens on its own port and connects to the processes started before it, so every
-delivery is one direct hop and no routing process competes with the agents for the CPU.  A
-config file (e.g. issue 8's client-via-router or secured configs) replaces these defaults as a
-whole; ``--connect``/``--listen`` given on the command line then replace its endpoints.
+The launcher (see ``launcher.py``) picks the topology: by default its own session is a router and
+every other process a client of it; ``--topology mesh`` makes every process a peer with its own
+listen port.  A config file (e.g. issue 8's client-via-router or secured configs) replaces these
+defaults as a whole; ``--connect``/``--listen`` given on the command line then replace its endpoints.
 """
 
 from __future__ import annotations
@@ -60,7 +59,7 @@ def default_config(listen: Sequence[str] = (), connect: Sequence[str] = (), mode
 
 
 def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (),
-                config_file: str | Path | None = None) -> zenoh.Config:
+                config_file: str | Path | None = None, mode: str = "peer") -> zenoh.Config:
     """The Zenoh config of a runtime process.
 
     Without ``config_file`` it is :func:`default_config`.  With it, the file (JSON5) is used as is,
@@ -68,7 +67,7 @@ def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (),
     replace the file's endpoints.
     """
     if config_file is None:
-        return zenoh.Config.from_json5(json.dumps(default_config(listen, connect)))
+        return zenoh.Config.from_json5(json.dumps(default_config(listen, connect, mode)))
     path = Path(config_file)
     if not path.is_file():
         raise SessionConfigError(f"--zenoh-config: {path}: no such file")

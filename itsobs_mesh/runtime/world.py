@@ -42,7 +42,7 @@ from itsobs_mesh.metrics import steady_state
 from itsobs_mesh.scenario import Scenario, load_scenario
 from itsobs_mesh.world import World
 from itsobs_mesh.runtime import codec
-from itsobs_mesh.runtime.agent import install_signal_handlers, setup_logging
+from itsobs_mesh.runtime.agent import OWNER_GRACE_S, install_signal_handlers, setup_logging
 from itsobs_mesh.runtime.keys import Keys
 from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
 
@@ -147,10 +147,18 @@ class WorldProcess:
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
         if not alive and role == "launcher" and ident == self.launcher:
-            self.exit_reason = "the launcher's liveliness token went away"
-            self.stop.set()
+            t = threading.Timer(OWNER_GRACE_S, self._launcher_check, args=(ident,))
+            t.daemon = True
+            t.start()
         with self.cond:
             self.cond.notify_all()
+
+    def _launcher_check(self, ident: str) -> None:
+        if self.live is not None and not self.live.is_alive("launcher", ident) and not self.stop.is_set():
+            self.exit_reason = f"the launcher's liveliness token went away (for {OWNER_GRACE_S:g} s)"
+            self.stop.set()
+            with self.cond:
+                self.cond.notify_all()
 
     def _on_status(self, query) -> None:
         try:

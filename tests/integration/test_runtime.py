@@ -42,9 +42,10 @@ def _assert_same_estimates(res, sim):
     assert np.array_equal(res.truth, sim.truth)
 
 
-def test_lockstep_run_matches_simulate(reference):
+@pytest.mark.parametrize("topology", ["router", "mesh"])
+def test_lockstep_run_matches_simulate(reference, topology):
     design, sim = reference
-    res = run_scenario(FIG1, steps=STEPS, design=design, join_timeout=60, run_timeout=120)
+    res = run_scenario(FIG1, steps=STEPS, design=design, join_timeout=60, run_timeout=120, topology=topology)
     _assert_same_estimates(res, sim)
     s = res.summary
     assert s["steps"] == STEPS and s["mode"] == "lockstep" and s["completed"]
