@@ -301,6 +301,7 @@ def runtime_realtime(path: Path, steps: int) -> dict:
 
     def ready(info):
         sampler.pids.update(info["pids"])
+        sampler.pids["launcher+router"] = os.getpid()
         t0["t"] = time.monotonic()
 
     res = run_scenario(path, mode="realtime", steps=steps, design=simple_design(scn), on_ready=ready,
@@ -321,6 +322,8 @@ def runtime_realtime(path: Path, steps: int) -> dict:
         "agent_cpu_s_mean": sum(sampler.cpu[n] for n in agents) / len(agents),
         "agent_cpu_pct_mean": 100 * sum(sampler.cpu[n] for n in agents) / len(agents) / s["wall_s"],
         "world_cpu_s": sampler.cpu.get("world"),
+        "launcher_cpu_s": sampler.cpu.get("launcher+router"),
+        "launcher_rss_mb": sampler.rss.get("launcher+router"),
         "messages_per_step": s["messages_per_step"], "deliveries_per_step": s["deliveries_per_step"],
         "arcs": s["arcs"], "n": s["n_avs"],
     }
@@ -384,7 +387,8 @@ def main(argv=None) -> int:
         print(f"  agent RSS peak max {r['agent_rss_mb_max']} MB, mean {r['agent_rss_mb_mean']:.1f} MB (target <= 80); "
               f"world {r['world_rss_mb']} MB")
         print(f"  agent CPU mean {r['agent_cpu_s_mean']:.2f} s ({r['agent_cpu_pct_mean']:.1f} % of one core); "
-              f"world CPU {r['world_cpu_s']:.2f} s")
+              f"world CPU {r['world_cpu_s']:.2f} s; launcher (hosts the router) CPU {r['launcher_cpu_s']:.2f} s, "
+              f"RSS {r['launcher_rss_mb']} MB")
         print(f"  messages per step {r['messages_per_step']:.2f} (n = {r['n']}), deliveries per step "
               f"{r['deliveries_per_step']:.2f} (arcs = {r['arcs']})")
         out["realtime"] = r

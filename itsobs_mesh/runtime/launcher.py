@@ -208,6 +208,7 @@ def run_scenario(
     keep_logs: bool = False,
     on_ready: Callable[[dict], None] | None = None,
     topology: str = "router",
+    on_started: Callable[[dict], None] | None = None,
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
 
@@ -216,6 +217,10 @@ def run_scenario(
     ``agent --connect``; their command lines are printed).  ``progress``: a callback receiving
     each :class:`codec.Progress`, True for a TTY status line, None/False for quiet.
     ``run_timeout`` bounds the whole run (None: generous default from the scenario).
+    ``on_started(info)`` is called once the launcher's session is open and before any child is
+    spawned, ``on_ready(info)`` once every process has joined (just before ``ctl/start``); ``info``
+    has ``run_id``, ``endpoints`` (the launcher's first; agents started by hand connect to it),
+    ``workdir`` and, for ``on_ready``, the children's ``pids``.
     """
     import zenoh
 
@@ -302,6 +307,8 @@ def run_scenario(
         live = Liveliness(session, keys)
         token = session.liveliness().declare_token(keys.alive("launcher", launcher_id))
         try:
+            if on_started is not None:
+                on_started({"run_id": run_id, "endpoints": ep, "workdir": str(workdir)})
             wargs = [*_module_argv("world"), "--scenario", str(path), "--mode", mode, "--steps", str(steps),
                      "--result", str(result_file), "--wait-start", "--stall-timeout", str(stall_timeout),
                      "--join-timeout", str(join_timeout), *common, *net_args(1)]

@@ -10,7 +10,8 @@ without sensors gets an empty one: it is also the step tick) and the truth on ``
 Clock: *lockstep* — step k+1 is published once every AV whose liveliness token is present has
 published its message of step k (an AV that vanishes is no longer waited for; a live one silent
 for ``--stall-timeout`` is given up on, logged).  *realtime* — step k is published at t0 + (k−1)·dt
-of wall-clock time whatever the AVs do; AVs wait for neighbours ``deadline_fraction``·dt at most.
+of wall-clock time whatever the AVs do; AVs wait for neighbours ``deadline_fraction``·dt at most and
+never past the next tick.
 
 Scorekeeping: it subscribes to ``av/*/msg`` and ``av/*/final`` (the estimates x̂_{j,k-1|k-1} ride
 on the step-k messages), so it knows every AV's MSE — it is the only process that holds both truth
@@ -55,7 +56,7 @@ PROGRESS_PERIOD_S = 0.1
 class WorldProcess:
     def __init__(self, scenario: Scenario, keys: Keys, mode: str = "lockstep", steps: int | None = None,
                  seed: int | None = None, wait_start: bool = False, launcher: str | None = None,
-                 stall_timeout: float = 10.0, join_timeout: float = 120.0, deadline_fraction: float = 0.8):
+                 stall_timeout: float = 10.0, join_timeout: float = 120.0, deadline_fraction: float = 1.0):
         if mode not in MODES:
             raise ValueError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
         if not 0 < deadline_fraction <= 1:
@@ -390,8 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)
     p.add_argument("--stall-timeout", type=float, default=10.0)
     p.add_argument("--join-timeout", type=float, default=120.0)
-    p.add_argument("--deadline-fraction", type=float, default=0.8,
-                   help="realtime: AVs wait this fraction of dt for their neighbours")
+    p.add_argument("--deadline-fraction", type=float, default=1.0,
+                   help="realtime: AVs wait at most this fraction of dt for their neighbours (and never past "
+                        "the next tick; default 1: a step-k message must arrive before step k+1 starts)")
     return p
 
 

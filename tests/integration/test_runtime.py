@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -170,3 +172,74 @@ def test_unknown_external_av_is_a_clear_error():
     with pytest.raises(ValueError, match="--external: zz not AVs"):
         run_scenario(FIG1, steps=5, external=["zz"])
     assert RunError  # exported for callers
+
+
+def _cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "itsobs_mesh", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def test_status_command_queries_every_live_agent():
+    results: dict = {}
+
+    def query(info):
+        ep = info["endpoints"][0]
+        results["json"] = _cli("status", "--run", info["run_id"], "--connect", ep, "--json")
+        results["table"] = _cli("status", "--run", info["run_id"], "--connect", ep)
+
+    threads = []
+
+    def on_ready(info):
+        t = threading.Thread(target=query, args=(info,))
+        t.start()
+        threads.append(t)
+
+    res = run_scenario(FIG1, mode="realtime", steps=120, on_ready=on_ready, join_timeout=60, run_timeout=120)
+    for t in threads:
+        t.join(60)
+    j = results["json"]
+    assert j.returncode == 0, j.stderr
+    st = json.loads(j.stdout)
+    assert sorted(st) == ["a", "b", "c", "d"]
+    assert st["c"]["in_neighbours"] == ["a", "b", "d"] and st["a"]["ready"] is True
+    assert all(s["run"] == res.summary["run_id"] for s in st.values())
+    table = results["table"]
+    assert table.returncode == 0, table.stderr
+    lines = table.stdout.splitlines()
+    assert lines[0].split()[:3] == ["av", "step", "steps"] and [ln.split()[0] for ln in lines[1:5]] == ["a", "b", "c", "d"]
+    assert res.summary["mode"] == "realtime" and res.summary["steps"] == 120
+
+
+def test_status_of_an_unknown_run_fails_cleanly():
+    r = _cli("status", "--run", f"nobody-{os.getpid()}", "--connect", "tcp/127.0.0.1:1", "--timeout", "0.5")
+    assert r.returncode == 1 and "no agent" in r.stderr
+
+
+def test_an_agent_started_by_hand_joins_the_run(reference, tmp_path):
+    from itsobs_mesh.design import load_design, save_design
+
+    design, _ = reference
+    scn = load_scenario(FIG1)
+    dfile = tmp_path / "fig1-design.npz"
+    save_design(design, dfile, scn)
+    sim = simulate(scn, design=load_design(dfile, scn), steps=STEPS)
+    hand: list[subprocess.Popen] = []
+
+    def start_c(info):
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        hand.append(subprocess.Popen([sys.executable, "-m", "itsobs_mesh", "agent", "--scenario", str(FIG1), "--id", "c",
+                                      "--run", info["run_id"], "--connect", info["endpoints"][0], "--design", str(dfile)],
+                                     env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+
+    try:
+        res = run_scenario(FIG1, steps=STEPS, design=dfile, external=["c"], on_started=start_c,
+                           join_timeout=60, run_timeout=120)
+        assert hand[0].wait(15) == 0  # it leaves on the launcher's ctl/stop
+    finally:
+        for p in hand:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+    _assert_same_estimates(res, sim)
+    assert res.summary["external"] == ["c"] and res.summary["per_av"]["c"]["decode_errors"] == 0
