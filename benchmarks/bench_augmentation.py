@@ -150,8 +150,8 @@ def main() -> int:
         print(f"exact vs the ILP optimum (n ≤ {args.ilp_max_n}, simple graphs): equal on {same}/{len(pairs)} "
               f"instances, mean added/optimum = {statistics.mean(ro):.4f}, max = {max(ro):.3f}")
     if not args.no_paper:
-        pr = [row["p_reached"] for row in rows]
-        print(f"paper Algorithm 1: reached κ on {statistics.mean(pr):.1f} % of (family, n, κ) cells on average, "
+        pr = sum(row["p_reached"] * len(row["ratios"]) for row in rows) / max(sum(len(row["ratios"]) for row in rows), 1)
+        print(f"paper Algorithm 1: reached κ on {pr:.1f} % of instances (audited), "
               f"added {sum(row['p_added'] for row in rows) / max(sum(row['added'] for row in rows), 1e-9):.2f}× "
               f"the links of the exact method in total")
     print("\nscaling of the exact method (mean seconds, κ = 3):")
