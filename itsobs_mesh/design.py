@@ -43,6 +43,8 @@ redone minimising the cost summed over the nominal network and all tolerated cas
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import json
 import time
 from dataclasses import dataclass, field, replace
@@ -58,6 +60,43 @@ from itsobs_mesh.observer import ObserverParams
 from itsobs_mesh.scenario import Scenario, ScenarioError
 
 WEIGHT_MODES = ("paper", "designed", "per-hdv")
+
+
+@contextlib.contextmanager
+def _blas_threads(k: int = 1):
+    """Limit the loaded OpenBLAS libraries to ``k`` threads for the duration (restored afterwards).
+
+    The design works on many small (≤ 600) matrices; on a shared, loaded machine OpenBLAS threads
+    oversubscribe the cores and made one n = 50 cost evaluation ~100× slower than single-threaded.
+    """
+    handles = []
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as fh:
+            paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln and ".so" in ln})
+    except OSError:
+        paths = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("64_", ""):
+            for prefix in ("scipy_openblas", "openblas"):
+                setter = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                getter = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                if setter is not None and getter is not None:
+                    handles.append((setter, int(getter())))
+                    break
+            else:
+                continue
+            break
+    try:
+        for setter, _ in handles:
+            setter(ctypes.c_int(k))
+        yield
+    finally:
+        for setter, old in handles:
+            setter(ctypes.c_int(old))
 DESIGN_FORMAT = "itsobs-mesh-design/1"
 MIN_WEIGHT = 1e-3  # floor of every designed link weight: keeps each link usable after others fail
 
@@ -162,7 +201,7 @@ def block_covariance(block: HdvBlock, K: np.ndarray) -> np.ndarray:
         return np.zeros((0, 0))
     if np.max(np.abs(np.linalg.eigvals(Phi))) >= 1.0:
         return np.full((d, d), np.inf)
-    P = scipy.linalg.solve_discrete_lyapunov(Phi, block_noise(block, K))
+    P, _ = _dlyap_pair(Phi, block_noise(block, K), None)
     return 0.5 * (P + P.T)
 
 
@@ -297,6 +336,7 @@ class _Case:
     hears: np.ndarray  # (n, n) bool, i hears j (diagonal included)
     alive: np.ndarray  # (n,) bool
     weight: float = 1.0
+    barrier: bool = False  # enters the cost as weight·log(J_case): keeps it stable without dominating
 
 
 @dataclass(frozen=True)
@@ -356,6 +396,38 @@ def _sub_case(sub: _Sub, case: _Case) -> _SubCase:
     return _SubCase(a, h, D, Rt, case.hears[np.ix_(a, a)], W, sub.omega[a])
 
 
+def _dlyap_pair(Phi: np.ndarray, S1: np.ndarray, S2: np.ndarray | None):
+    """P = ΦPΦᵀ + S1 and Y = ΦᵀYΦ + S2 with one real Schur form (bilinear transform, LAPACK trsyl).
+
+    With M = (Φ − I)(Φ + I)⁻¹ = U T Uᵀ both become continuous Lyapunov equations, M X + X Mᵀ = C₁ and
+    Mᵀ Y + Y M = C₂, i.e. triangular Sylvester equations in T and Tᵀ.  Falls back to scipy if Φ + I is singular.
+    """
+    d = Phi.shape[0]
+    I = np.eye(d)
+    try:
+        inv = np.linalg.inv(Phi + I)
+    except np.linalg.LinAlgError:
+        P = scipy.linalg.solve_discrete_lyapunov(Phi, S1)
+        Y = scipy.linalg.solve_discrete_lyapunov(Phi.T, S2) if S2 is not None else None
+        return P, Y
+    M = (Phi - I) @ inv
+    T, U = scipy.linalg.schur(M, output="real")
+    trsyl = scipy.linalg.get_lapack_funcs("trsyl", (T,))
+    C1 = U.T @ (-2.0 * inv @ S1 @ inv.T) @ U
+    x, scale, info = trsyl(T, T, C1, trana="N", tranb="T")
+    if info < 0:
+        raise np.linalg.LinAlgError(f"trsyl failed ({info})")
+    P = U @ (x / scale) @ U.T
+    Y = None
+    if S2 is not None:
+        C2 = U.T @ (-2.0 * inv.T @ S2 @ inv) @ U
+        y, scale, info = trsyl(T, T, C2, trana="T", tranb="N")
+        if info < 0:
+            raise np.linalg.LinAlgError(f"trsyl failed ({info})")
+        Y = U @ (y / scale) @ U.T
+    return P, Y
+
+
 def _evaluate(F, Q, sc: _SubCase, K: np.ndarray, W: np.ndarray, gamma: float, grad: bool):
     """Cost Σ_i ω_i tr(P_ii) and its gradients w.r.t. K (na, r, r) and W (na, na); None if unstable."""
     na, r = K.shape[0], F.shape[0]
@@ -366,15 +438,16 @@ def _evaluate(F, Q, sc: _SubCase, K: np.ndarray, W: np.ndarray, gamma: float, gr
     Phi = Phi4.reshape(na * r, na * r)
     GQ = G @ Q
     S4 = np.einsum("iac,lbc->ialb", GQ, G)
-    T = np.einsum("iac,iclb->ialb", K, sc.Rt)
+    T = np.einsum("iac,iclb->ialb", K, sc.Rt, optimize=True)
     S4 = S4 + np.einsum("ialc,lbc->ialb", T, K)
     Sigma = S4.reshape(na * r, na * r)
     Sigma = 0.5 * (Sigma + Sigma.T)
     Om = np.kron(np.diag(sc.omega), I)
     try:
-        Y = scipy.linalg.solve_discrete_lyapunov(Phi.T, Om)
+        P, Y = _dlyap_pair(Phi, Sigma, Om)
         Y = 0.5 * (Y + Y.T)
-        if not np.all(np.isfinite(Y)):
+        P = 0.5 * (P + P.T)
+        if not (np.all(np.isfinite(Y)) and np.all(np.isfinite(P))):
             return None
         np.linalg.cholesky(Y)  # Y ≻ 0 with Ω ≻ 0 proves ρ(Φ) < 1
     except (np.linalg.LinAlgError, ValueError):
@@ -384,15 +457,14 @@ def _evaluate(F, Q, sc: _SubCase, K: np.ndarray, W: np.ndarray, gamma: float, gr
         return None
     if not grad:
         return J, None, None
-    P = scipy.linalg.solve_discrete_lyapunov(Phi, Sigma)
-    P = 0.5 * (P + P.T)
     gPhi4 = (2.0 * Y @ Phi @ P).reshape(na, r, na, r)
     Y4 = Y.reshape(na, r, na, r)
     # ∂J/∂G_i: through Φ (Φ_ij = W_ij G_i γF) and through Σ (G_i Q G_lᵀ)
     gG = np.einsum("iajb,ij,cb->iac", gPhi4, W, gamma * F)
     gG += 2.0 * np.einsum("ialb,lbc->iac", Y4, G) @ Q
     gK = -gG @ np.transpose(sc.D, (0, 2, 1))
-    gK += 2.0 * np.einsum("ialb,lbc,lcid->iad", Y4, K, sc.Rt)
+    YK = np.einsum("ialb,lbc->ialc", Y4, K)
+    gK += 2.0 * np.einsum("ialc,lcid->iad", YK, sc.Rt)
     gW = np.einsum("iajb,iab->ij", gPhi4, GF)
     return J, gK, gW
 
@@ -500,7 +572,11 @@ class _Problem:
                 if res is None:
                     return (np.inf, None) if grad else np.inf
                 w = s.mult * case.weight
-                J += w * res[0]
+                if case.barrier:
+                    J += w * np.log(res[0])
+                    w = w / res[0]
+                else:
+                    J += w * res[0]
                 if grad:
                     gK_full[sc.a] += w * res[1]
                     if self.free:
@@ -533,8 +609,21 @@ class _Problem:
                 out = max(out, _rho_sub(s.F, sc, Ks[u][sc.a], self.case_weights(x, u, c), gamma))
         return out
 
+    def blend_uniform(self, x: np.ndarray, b: float) -> np.ndarray:
+        """x with its weights replaced by (1 − b) W + b U (U uniform on the links)."""
+        if not self.free or b == 0.0:
+            return x
+        Wn, _ = self.weights(x)
+        U = self.adj / self.adj.sum(axis=1, keepdims=True)
+        Wb = (1 - b) * Wn + b * U
+        eps, k = self.floor()
+        S = (Wb - eps[:, None]) / (1.0 - k * eps)[:, None]
+        out = x.copy()
+        out[self.n_gain:] = np.log(np.maximum(S[self.supp[:, 0], self.supp[:, 1]], 1e-300))
+        return out
+
     def total_weight(self) -> float:
-        return sum(s.mult for s in self.subs) * sum(c.weight for c in self.cases)
+        return sum(s.mult for s in self.subs) * sum(c.weight for c in self.cases if not c.barrier)
 
 
 def _lbfgs(fun, x0: np.ndarray, maxiter: int, ftol: float = 1e-10, memory: int = 12):
@@ -602,34 +691,35 @@ class _Solve:
     iterations: int = 0
 
 
-def _solve(prob: _Problem, x0: np.ndarray, maxiter: int, stage_iter: int = 60, max_stages: int = 60) -> _Solve:
-    """Discount homotopy to a stabilising point (if x0 is not), then L-BFGS on the true cost."""
+def _solve(prob: _Problem, x0: np.ndarray, maxiter: int, stage_iter: int = 40, max_stages: int = 200,
+           ftol: float = 1e-10) -> _Solve:
+    """Discount homotopy to a stabilising point (if x0 is not), then L-BFGS on the true cost.
+
+    Stage: minimise the cost of the discounted dynamics γΦ (stable at the start of the stage), then raise
+    γ so that the stability slack 1 − γρ(Φ) halves — γ grows at every stage while ρ(γΦ) < 1 holds.
+    """
     x = x0.copy()
     rho = prob.rho(x)
     total = 0
-    stalls = 0
-    if rho >= 1.0 - 1e-9:
+    if rho >= 1.0:
         gamma = 0.99 / rho
         for _ in range(max_stages):
-            x, _, it = _lbfgs(lambda z: prob.fun(z, gamma), x, stage_iter)
+            x, _, it = _lbfgs(lambda z: prob.fun(z, gamma), x, stage_iter, ftol)
             total += it
             rho = prob.rho(x)
-            if rho < 0.999:
+            if rho < 1.0:
                 break
-            new = 0.99 / rho
-            if new <= gamma * (1.0 + 1e-3):
-                stalls += 1
-                if stalls >= 3:
-                    return _Solve(x, np.inf, rho, False,
-                                  f"discount homotopy stalled at γ = {gamma:.4f}: the best block-diagonal gain found "
-                                  f"leaves ρ = {rho:.5f} ≥ 1 (stabilising structured gains may not exist for these "
-                                  f"weights; try --weights designed or per-hdv)", total)
-            else:
-                stalls = 0
-            gamma = max(gamma, min(new, 1.0))
+            new = min(1.0, (1.0 + gamma * rho) / (2.0 * rho))
+            if new - gamma < 1e-6:
+                return _Solve(x, np.inf, rho, False,
+                              f"discount homotopy stalled at γ = {gamma:.5f}: the best block-diagonal gain found "
+                              f"leaves ρ = {rho:.5f} ≥ 1 (stabilising structured gains may not exist for these "
+                              "weights; designed weights (--weights designed or per-hdv) usually help)", total)
+            gamma = new
         else:
-            return _Solve(x, np.inf, rho, False, f"discount homotopy did not reach γ = 1 (ρ = {rho:.5f})", total)
-    x, J, it = _lbfgs(prob.fun, x, maxiter)
+            return _Solve(x, np.inf, rho, False,
+                          f"discount homotopy did not reach γ = 1 in {max_stages} stages (ρ = {rho:.5f} ≥ 1)", total)
+    x, J, it = _lbfgs(prob.fun, x, maxiter, ftol)
     total += it
     rho = prob.rho(x)
     return _Solve(x, J, rho, bool(np.isfinite(J) and rho < 1.0), "", total)
@@ -752,6 +842,7 @@ def design_scenario(
     fault_tolerant: bool | None = None,
     effort: str = "fast",
     objective: str = "ratio",
+    fault_weight: float = 0.01,
 ) -> Design:
     """Design weights and gains for a scenario and certify the result.
 
@@ -760,8 +851,15 @@ def design_scenario(
     else "paper".  ``fault_tolerant``: None checks every tolerated single failure and redesigns for the
     whole set only if one is not stable; True always designs for the set; False ignores failures.
     ``effort``: "fast" (bounded iterations, for on-the-fly use) or "full".  ``objective``: "ratio" (mean
-    MSE / information-delay bound over AVs) or "mse" (mean MSE).
+    MSE / information-delay bound over AVs) or "mse" (mean MSE).  ``fault_weight``: λ of the failure cases in a
+    fault-tolerant redesign, whose cost is J_nominal + λ/|cases| Σ log J_case (a barrier: finite only while
+    every case is stable, and small next to the nominal MSE).
     """
+    with _blas_threads(1):
+        return _design_scenario(scenario, weights, W, fault_tolerant, effort, objective, fault_weight)
+
+
+def _design_scenario(scenario, weights, W, fault_tolerant, effort, objective, fault_weight) -> Design:
     t0 = time.perf_counter()
     if weights is None:
         weights = "per-hdv" if scenario.network.weights == "designed" else "paper"
@@ -772,6 +870,7 @@ def design_scenario(
     if objective not in ("ratio", "mse"):
         raise DesignError("design_scenario", "objective", f"expected 'ratio' or 'mse', got {objective!r}")
     maxiter = 300 if effort == "fast" else 3000
+    ftol = 1e-7 if effort == "fast" else 1e-10
     net = Network.from_scenario(scenario)
     n, N = len(scenario.avs), len(scenario.hdvs)
     m = scenario.motion_model().m
@@ -821,8 +920,8 @@ def design_scenario(
             comps.setdefault(a, []).append(subs[u])
         return [_Problem(ss, cases, adj, True) for ss in comps.values()]
 
-    def initial(prob: _Problem) -> list[np.ndarray]:
-        """Candidate starting points, best first."""
+    def initial(prob: _Problem) -> list:
+        """Candidate starting points (callables, tried in order), best first."""
         Kloc, roots = [], []
         for s in prob.subs:
             K, root = _local_gains_sub(s, adj)
@@ -830,7 +929,7 @@ def design_scenario(
             roots.append(root)
         xg = prob.pack_gains(Kloc)
         if not prob.free:
-            return [xg]
+            return [lambda: xg]
         cands = []
         if all(rt.any() for rt in roots):
             common = np.logical_and.reduce(roots)
@@ -842,29 +941,39 @@ def design_scenario(
                         K2 = K.copy()
                         K2[~common] = 0.0
                         Ks.append(K2)
-                    cands.append(np.concatenate([prob.pack_gains(Ks), Th[prob.supp[:, 0], prob.supp[:, 1]]]))
-        # the paper setting (fixed scenario weights, optimised K) is a feasible point of the joint problem;
-        # starting from it too makes the designed weights never worse than the paper's
-        W0 = prob.subs[0].W0
-        th0 = np.log(np.maximum(W0[prob.supp[:, 0], prob.supp[:, 1]], 1e-300))
-        Kp = []
-        for s, K in zip(prob.subs, Kloc):
-            fixed = _Problem([s], prob.cases, adj, False)
-            sol = _solve(fixed, fixed.pack_gains([K]), maxiter)
-            Kp.append(fixed.gains(sol.x)[0] if sol.stable else K)
-        cands.append(np.concatenate([prob.pack_gains(Kp), th0]))
+                    x_tree = np.concatenate([prob.pack_gains(Ks), Th[prob.supp[:, 0], prob.supp[:, 1]]])
+                    cands.append(lambda: x_tree)
+
+        def paper_start() -> np.ndarray:
+            # the paper setting (fixed scenario weights, optimised K) is a feasible point of the joint
+            # problem; starting from it too makes the designed weights never worse than the paper's
+            W0 = prob.subs[0].W0
+            th0 = np.log(np.maximum(W0[prob.supp[:, 0], prob.supp[:, 1]], 1e-300))
+            Kp = []
+            for s, K in zip(prob.subs, Kloc):
+                fixed = _Problem([s], prob.cases, adj, False)
+                sol = _solve(fixed, fixed.pack_gains([K]), maxiter, ftol=ftol)
+                Kp.append(fixed.gains(sol.x)[0] if sol.stable else K)
+            return np.concatenate([prob.pack_gains(Kp), th0])
+
+        cands.append(paper_start)
         return cands
 
-    def run(cases: list[_Case], starts: list[list[np.ndarray]] | None = None):
+    def run(cases: list[_Case], starts: list[list] | None = None, first_stable: bool = False):
         probs = problems_for(cases)
         results, notes, J, rho_all, ok = [], [], 0.0, 0.0, True
         for p_idx, prob in enumerate(probs):
             cands = starts[p_idx] if starts is not None else initial(prob)
             best: _Solve | None = None
-            for x0 in cands:
-                sol = _solve(prob, x0, maxiter)
+            for make in cands:
+                sol = _solve(prob, make(), maxiter, ftol=ftol)
                 if best is None or (sol.stable and (not best.stable or sol.J < best.J)):
                     best = sol
+                # the mean MSE/bound ratio is ≥ 1: within 0.1 % of it no other start can do better
+                if objective == "ratio" and best.stable and best.J / prob.total_weight() <= 1.001:
+                    break
+                if first_stable and best.stable:
+                    break
             if best is None:
                 raise AssertionError("no candidate start")
             results.append((prob, best.x))
@@ -883,26 +992,54 @@ def design_scenario(
     notes += run_notes
     Wd, gains = assemble(results)
     tolerant = False
+    redesigned = False
     if fault_tolerant is not False and ok and not diagnosis:
-        design0 = certified_design(scenario, "tmp", Wd, gains)
-        cases = [c for c in fault_cases(scenario, design0) if c.tolerated]
-        need = fault_tolerant is True or any(not c.spectral_radius < 1.0 for c in cases)
-        if need and cases:
-            fcases = nominal + [_Case(c.fault, c.net.adjacency().astype(bool),
-                                      np.array([a in c.net.alive for a in c.net.av_ids])) for c in cases]
-            starts = [[res[1]] for res in results]
-            probs_f, results_f, Jf, okf, notes_f = run(fcases, starts)
-            if okf:
-                Wd, gains = assemble(results_f)
-                tolerant = True
-                J = _nominal_objective(results_f)
+        tcases = [_Case(name, fnet.adjacency().astype(bool), np.array([a in fnet.alive for a in fnet.av_ids]))
+                  for name, fnet in tolerated_failures(scenario)]
+        # cheap check on the (deduplicated, per-axis) sub-problems; design_report re-certifies each case
+        # on the explicitly built full blocks
+        def case_rhos(res) -> np.ndarray:
+            out = np.zeros(len(tcases))
+            for prob, x in res:
+                p2 = _Problem(prob.subs, tcases, adj, prob.free)
+                out = np.maximum(out, [p2.rho(x, cases=[k]) for k in range(len(tcases))])
+            return out
+
+        rhos = case_rhos(results) if tcases else np.zeros(0)
+        need = bool(tcases) and (fault_tolerant is True or bool(np.any(rhos >= 1.0)))
+        if need:
+            # active set: design for the nominal network plus the failures that are not stable (with a small
+            # total weight: their costs act as barriers keeping them stable, the nominal MSE stays the goal);
+            # add failures that become unstable and repeat
+            active = list(range(len(tcases))) if fault_tolerant is True else [k for k in range(len(tcases)) if rhos[k] >= 1.0]
+            cur = results
+            for _round in range(6):
+                w = fault_weight / len(active)
+                cases = nominal + [replace(tcases[k], weight=w, barrier=True) for k in active]
+                # start from the current design with its weights pulled towards uniform (designed weights sit
+                # on the floor, where the softmax is saturated and no gradient can revive a link)
+                starts = [[(lambda p=res[0], x=res[1], b=b: p.blend_uniform(x, b)) for b in (0.2, 0.5, 0.0)]
+                          if res[0].free else [(lambda x=res[1]: x)] for res in cur]
+                _, cur, _, okf, notes_f = run(cases, starts, first_stable=effort == "fast")
+                if not okf:
+                    notes += [f"fault-tolerant redesign failed (worst single failure ρ = {rhos.max():.5f}): " + x
+                              for x in notes_f]
+                    break
+                rhos_new = case_rhos(cur)
+                more = [k for k in range(len(tcases)) if rhos_new[k] >= 1.0 and k not in active]
+                if not more:
+                    Wd, gains = assemble(cur)
+                    tolerant = redesigned = True
+                    J = _nominal_objective(cur)
+                    break
+                active += more
             else:
-                notes += ["fault-tolerant redesign failed: " + x for x in notes_f]
-        elif not need:
-            tolerant = bool(cases)
+                notes.append("fault-tolerant redesign: the set of unstable single failures did not settle")
+        else:
+            tolerant = bool(tcases)
     method = {"paper": "paper-weights+optimal-K", "designed": "designed-W+K", "per-hdv": "per-hdv-W+K"}[weights]
-    if tolerant:
-        method += "+fault-tolerant"
+    if redesigned:
+        method += "+fault-set"
     return certified_design(scenario, method, Wd, gains, reason="; ".join(notes), objective=float(J),
                             seconds=time.perf_counter() - t0, fault_tolerant=tolerant)
 
@@ -956,7 +1093,28 @@ def single_failure_networks(scenario: Scenario) -> list[tuple[str, Network]]:
     return out
 
 
+def _hdvs_lost(scenario: Scenario, net: Network) -> list[str]:
+    """HDVs that no surviving AV senses detectably on ``net`` (no design can track them)."""
+    lost = []
+    for b in hdv_blocks(scenario, None, net):
+        sens = [j for j in b.sensing() if b.alive[j]]
+        if not sens or not _detectable(b.A, [b.C[j] for j in sens]):
+            lost.append(b.hdv)
+    return lost
+
+
+def tolerated_failures(scenario: Scenario) -> list[tuple[str, Network]]:
+    """Single failures after which the network is strongly connected and every HDV is still sensed."""
+    return [(name, fnet) for name, fnet in single_failure_networks(scenario)
+            if fnet.is_strongly_connected() and not _hdvs_lost(scenario, fnet)]
+
+
 def fault_cases(scenario: Scenario, design: Design, only_connected: bool = True) -> list[FaultCase]:
+    with _blas_threads(1):
+        return _fault_cases(scenario, design, only_connected)
+
+
+def _fault_cases(scenario: Scenario, design: Design, only_connected: bool) -> list[FaultCase]:
     """The design on every single failure that keeps the network strongly connected (all, if not ``only_connected``)."""
     out = []
     for name, fnet in single_failure_networks(scenario):
@@ -964,11 +1122,7 @@ def fault_cases(scenario: Scenario, design: Design, only_connected: bool = True)
         if only_connected and not sc:
             continue
         blocks = hdv_blocks(scenario, design.weights, fnet)
-        lost = []
-        for b in blocks:
-            sens = [j for j in b.sensing() if b.alive[j]]
-            if not sens or not _detectable(b.A, [b.C[j] for j in sens]):
-                lost.append(b.hdv)
+        lost = _hdvs_lost(scenario, fnet)
         certs = [certify(b, design.gains[:, h]) for h, b in enumerate(blocks)]
         rho = max(c.rho for c in certs)
         ok = all(c.certified for c in certs)
@@ -1002,6 +1156,11 @@ def _num(x: float) -> float | str | None:
 
 def design_report(scenario: Scenario, design: Design, with_faults: bool = True) -> dict:
     """Everything a user needs about a design: certificate, per-AV MSE and both bounds, fault cases."""
+    with _blas_threads(1):
+        return _design_report(scenario, design, with_faults)
+
+
+def _design_report(scenario: Scenario, design: Design, with_faults: bool) -> dict:
     from itsobs_mesh.bounds import scenario_bounds
 
     ss = steady_state(scenario, design)
@@ -1032,7 +1191,7 @@ def design_report(scenario: Scenario, design: Design, with_faults: bool = True) 
         "max_ratio_delay": _num(np.nanmax(ss.mse / bd.delay)),
     }
     if with_faults:
-        out["fault_cases"] = [c.to_json() for c in fault_cases(scenario, design)]
+        out["fault_cases"] = [c.to_json() for c in _fault_cases(scenario, design, True)]
     return out
 
 
