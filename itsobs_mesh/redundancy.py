@@ -387,9 +387,6 @@ class _IG:
             self._cache[key] = (np.asarray(r, dtype=np.int64), np.asarray(c, dtype=np.int64))
         return self._cache[key]
 
-    def n_arcs(self) -> int:
-        return sum(len(s) for s in self.out)
-
     def link_matrix(self, root: int, k: int) -> sp.csr_matrix:
         """Unit arc capacities plus super-source n -> root and root -> super-sink n+1 of cap k."""
         key = ("L", root, k)
@@ -618,10 +615,6 @@ def minimum_link_cut(G: nx.Graph) -> CutWitness | None:
 # --------------------------------------------------------------------------------------------
 # Node connectivity
 # --------------------------------------------------------------------------------------------
-
-
-def _node_pair(g: _IG, M: sp.csr_matrix, s_node: int, t_node: int) -> tuple[int, Any]:
-    return _flow(M, s_node, t_node)
 
 
 def _node_roots(g: _IG, count: int) -> list[int]:
@@ -1437,10 +1430,6 @@ class _Ext:
 
     def add_link(self, i: int, j: int) -> None:
         self.g.add(i, j)
-        self._build()
-
-    def remove_link(self, i: int, j: int) -> None:
-        self.g.remove(i, j)
         self._build()
 
     def flow(self, src: Mapping[int, int], snk: Mapping[int, int], residual: bool = False) -> tuple[int, Any]:
