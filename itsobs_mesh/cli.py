@@ -126,19 +126,17 @@ def analysis_report(scenario: Scenario) -> dict:
 
 
 def _redundancy_figures(scenario: Scenario, net) -> dict:
-    """κ figures and single points of failure from redundancy.py (graph connectivity, not observability)."""
-    try:
-        from itsobs_mesh import redundancy
-    except ImportError:
-        return {}
+    """κ figures, minimum cuts, Menger paths and single points of failure of the graph (redundancy.py)."""
+    from itsobs_mesh import redundancy
+
     g = net.graph()
     if not scenario.network.directed:
         g = g.to_undirected()
-    out: dict[str, Any] = {}
-    for key, fn in (("link_connectivity", "link_connectivity"), ("node_connectivity", "node_connectivity")):
-        f = getattr(redundancy, fn, None)
-        if f is not None:
-            out[key] = int(f(g))
+    rep = redundancy.analyze_redundancy(g, scenario.sensing()).to_json()
+    out = {k: rep[k] for k in ("link_connectivity", "node_connectivity", "min_degree", "strong_bridges",
+                               "strong_articulation_points", "link_cut", "node_cut",
+                               "menger_link_paths", "menger_node_paths")}
+    out["hdv_resilience"] = rep["hdvs"]
     return out
 
 
@@ -152,9 +150,11 @@ def _print_analysis(r: dict) -> None:
     print(f"  every AV observes every HDV:   {yes(r['observable'])}")
     print(f"  Theorem 1 (SC + Lemma 1):      {yes(r['theorem1'])}")
     print(f"  (W⊗A, D_C) observable:         {yes(r['pair_observable'])}   detectable: {yes(r['pair_detectable'])}")
-    for k in ("link_connectivity", "node_connectivity"):
-        if k in r:
-            print(f"  {k.replace('_', ' ')+':':31s}{r[k]}")
+    print(f"  link / node connectivity:      {r['link_connectivity']} / {r['node_connectivity']}"
+          f"   (min degree {r['min_degree']})")
+    bridges = ", ".join(f"{u}-{v}" for u, v in r["strong_bridges"]) or "none"
+    print(f"  strong bridges:                {bridges}")
+    print(f"  strong articulation AVs:       {', '.join(r['strong_articulation_points']) or 'none'}")
     print("  sensing:                       " + "; ".join(f"{h} by {', '.join(v) or 'nobody'}" for h, v in r["sensing"].items()))
     for d in r["diagnostics"]:
         print(f"  ! {d}")
@@ -196,6 +196,58 @@ def _load_design_arg(scenario: Scenario, path: str | None):
     if loader is None:
         raise CliError("--design: this build cannot load design files")
     return loader(path, scenario)
+
+
+def _add_design(sub) -> None:
+    p = sub.add_parser("design", help="design weights and gains, certify them, compare each AV's MSE with its bounds")
+    p.add_argument("scenario")
+    p.add_argument("--weights", choices=("paper", "designed", "per-hdv"),
+                   help="paper: keep the scenario's W, design K; designed: one W and K; per-hdv: a W_h per HDV "
+                        "(default: per-hdv if the scenario says weights = \"designed\", else paper)")
+    p.add_argument("--effort", choices=("fast", "full"), default="full",
+                   help="optimisation effort (the simulator's on-the-fly default design uses fast)")
+    p.add_argument("--no-faults", action="store_true", help="do not check or design for single failures")
+    p.add_argument("-o", "--output", metavar="FILE", help="save the design (.npz) for `simulate/run --design FILE`")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_design)
+
+
+def _cmd_design(args) -> int:
+    from itsobs_mesh.design import design_report, design_scenario, save_design
+
+    scenario = _scenario(args.scenario)
+    design = design_scenario(scenario, args.weights, effort=args.effort,
+                             fault_tolerant=False if args.no_faults else None)
+    report = design_report(scenario, design, with_faults=not args.no_faults)
+    if args.output:
+        save_design(design, args.output, scenario)
+        report["saved_to"] = args.output
+    if args.json:
+        print_json(report)
+        return 0 if design.stable else 1
+    verdict = "certified stable" if design.stable else "NOT STABLE — no certificate"
+    print(f"Design of {scenario.name}: {design.method}, {verdict}, spectral radius {design.spectral_radius:.6f} "
+          f"({design.seconds:.2f} s)")
+    for c in design.certificates:
+        print(f"  {c.hdv}: ρ = {c.rho:.6f}, Lyapunov bound {_fmt(c.lyapunov_bound, 6)}, "
+              f"residual {c.residual:.1e}, {'certified' if c.certified else 'not certified'}")
+    if design.reason:
+        print(f"  note: {design.reason}")
+    print(f"  {'AV':8s} {'MSE':>11s} {'central':>11s} {'delay':>11s} {'MSE/delay':>10s}")
+    for av, v in report["per_av"].items():
+        print(f"  {av:8s} {_fmt(v['mse']):>11s} {_fmt(v['bound_central']):>11s} {_fmt(v['bound_delay']):>11s} "
+              f"{_fmt(v['ratio_delay']):>10s}")
+    cases = report.get("fault_cases", [])
+    if cases:
+        print("  single failures that keep the network strongly connected:")
+        for c in cases:
+            state = "certified" if c["certified"] else "NOT STABLE"
+            extra = f" — {c['reason']}" if c["reason"] else ""
+            print(f"    {c['fault']:24s} ρ = {c['spectral_radius']:.6f} {state:10s} "
+                  f"MSE max {_fmt(c['mse_max'])}{extra}")
+    if args.output:
+        print(f"  saved to {args.output}")
+    return 0 if design.stable else 1
 
 
 def _add_simulate(sub) -> None:
@@ -527,6 +579,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     # one line per command (keep this list in the order of `itsobs-mesh --help`)
     _add_analyze(sub)
+    _add_design(sub)
     _add_simulate(sub)
     _add_run(sub)
     _add_agent(sub)
