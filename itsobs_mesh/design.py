@@ -245,7 +245,9 @@ class Design:
     reason: str = ""  # why no stabilising design was found, or notes
     objective: float = float("nan")  # mean MSE/delay-bound ratio over AVs (the designed cost), if computed
     seconds: float = 0.0
-    fault_tolerant: bool = False  # designed for the nominal network and every tolerated single failure
+    fault_tolerant: bool = False  # every tolerated single failure checked (and, if needed, designed for) stable
+    av_ids: tuple[str, ...] = ()
+    hdv_ids: tuple[str, ...] = ()
 
     @property
     def spectral_radius(self) -> float:
@@ -278,7 +280,8 @@ def certified_design(scenario: Scenario, method: str, weights: np.ndarray, gains
     blocks = hdv_blocks(scenario, weights)
     certs = tuple(certify(b, gains[:, h]) for h, b in enumerate(blocks))
     W = np.stack([b.W for b in blocks])
-    return Design(method, W, np.asarray(gains, dtype=float), tuple(c.rho for c in certs), certs, **extra)
+    return Design(method, W, np.asarray(gains, dtype=float), tuple(c.rho for c in certs), certs, **extra,
+                  av_ids=scenario.av_ids, hdv_ids=scenario.hdv_ids)
 
 
 # ====================================================================== the foundation's baseline
@@ -1143,15 +1146,11 @@ def _fault_cases(scenario: Scenario, design: Design, only_connected: bool) -> li
 # ====================================================================== report
 
 
-def _num(x: float) -> float | str | None:
+def _num(x: float) -> float | None:
     if x is None:
         return None
     x = float(x)
-    if np.isnan(x):
-        return None
-    if np.isinf(x):
-        return "inf" if x > 0 else "-inf"
-    return x
+    return None if np.isnan(x) else x  # ±inf stays a float (JSON writers print it as null or Infinity)
 
 
 def design_report(scenario: Scenario, design: Design, with_faults: bool = True) -> dict:
@@ -1198,13 +1197,17 @@ def _design_report(scenario: Scenario, design: Design, with_faults: bool) -> dic
 # ====================================================================== save / load
 
 
-def save_design(design: Design, path: str | Path, scenario: Scenario) -> None:
+def save_design(design: Design, path: str | Path, scenario: Scenario | None = None) -> None:
     """Write a design as .npz: the arrays plus a JSON header naming the scenario, AVs and HDVs."""
+    av_ids = scenario.av_ids if scenario is not None else design.av_ids
+    hdv_ids = scenario.hdv_ids if scenario is not None else design.hdv_ids
+    if len(av_ids) != design.gains.shape[0] or len(hdv_ids) != design.gains.shape[1]:
+        raise DesignError(str(path), "design", "AV/HDV ids unknown or inconsistent with the arrays; pass the scenario")
     meta = {
         "format": DESIGN_FORMAT,
-        "scenario": scenario.name,
-        "av_ids": list(scenario.av_ids),
-        "hdv_ids": list(scenario.hdv_ids),
+        "scenario": scenario.name if scenario is not None else "",
+        "av_ids": list(av_ids),
+        "hdv_ids": list(hdv_ids),
         "m": int(design.gains.shape[-1]),
         "method": design.method,
         "reason": design.reason,
