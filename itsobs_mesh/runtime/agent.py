@@ -217,10 +217,14 @@ class Agent:
             elif sender in self.inbox.msgs.get(m.step, {}):
                 reason = f"duplicate message for step {m.step}"
             else:
-                self.inbox.msgs.setdefault(m.step, {})[sender] = m
+                got = self.inbox.msgs.setdefault(m.step, {})
+                got[sender] = m
                 with self._lock:
                     self.counters.received += 1
-                self.inbox.cond.notify_all()
+                # wake the step loop only when this completes what it waits for (saves a context
+                # switch per neighbour message); liveliness changes and ticks wake it too
+                if m.step == self.k + 1 and all(j in got or not self.live.is_alive("av", j) for j in self.in_nbrs):
+                    self.inbox.cond.notify_all()
                 return
         self._bad(key, reason)
 
@@ -461,6 +465,21 @@ def setup_logging() -> None:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
 
 
+def quiet_gc() -> None:
+    """Keep Python's cyclic GC off the message path.
+
+    Measured (py-spy on a 32-AV realtime run): ~25 % of an agent's samples were in gc_collect_main,
+    scanning the long-lived objects of the imports at every few thousand allocations, although
+    the per-message objects are acyclic and freed by reference counting.  Freeze what exists after
+    start-up and collect the young generation rarely.
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 20, 100)
+
+
 def install_signal_handlers(stop: threading.Event, on_stop=None) -> None:
     def handler(signum, _frame):
         stop.set()
@@ -517,6 +536,7 @@ def run_agent(args: argparse.Namespace) -> int:
     except SessionConfigError as exc:
         print(f"itsobs-mesh {prog}: error: {exc}", file=sys.stderr)
         return 1
+    quiet_gc()
     try:
         rc = agent.run(session)
     finally:

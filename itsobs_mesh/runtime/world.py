@@ -43,7 +43,7 @@ from itsobs_mesh.metrics import steady_state
 from itsobs_mesh.scenario import Scenario, load_scenario
 from itsobs_mesh.world import World
 from itsobs_mesh.runtime import codec
-from itsobs_mesh.runtime.agent import OWNER_GRACE_S, install_signal_handlers, setup_logging
+from itsobs_mesh.runtime.agent import OWNER_GRACE_S, install_signal_handlers, quiet_gc, setup_logging
 from itsobs_mesh.runtime.keys import Keys
 from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
 
@@ -117,9 +117,11 @@ class WorldProcess:
             if leaf == "msg":
                 self.per_step_msgs[s] += 1
                 self.latest[av] = max(self.latest[av], s)
+                if self.mode == "lockstep" and s == self.k and self.per_step_msgs[s] >= len(self.live.present("av")):
+                    self.cond.notify_all()  # possibly the last one the barrier waits for
             else:
                 self.finals.add(av)
-            self.cond.notify_all()
+                self.cond.notify_all()
 
     def _bad(self, key: str, reason: str) -> None:
         with self.cond:
@@ -418,6 +420,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SessionConfigError as exc:
         print(f"itsobs-mesh world: error: {exc}", file=sys.stderr)
         return 1
+    quiet_gc()
     try:
         rc = wp.run(session)
     finally:
