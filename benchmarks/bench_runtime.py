@@ -200,7 +200,7 @@ def message_sizes(scn, params):
     return msg, sensor, truth
 
 
-def bare_round(path: Path, steps: int, topology: str = "mesh") -> dict:
+def bare_round(path: Path, steps: int, topology: str = "router") -> dict:
     import zenoh
 
     from itsobs_mesh.design import simple_design
@@ -254,7 +254,7 @@ def bare_round(path: Path, steps: int, topology: str = "mesh") -> dict:
 
 # ----------------------------------------------------------------------------- measurements
 
-def runtime_lockstep(path: Path, steps: int, topology: str = "mesh") -> dict:
+def runtime_lockstep(path: Path, steps: int, topology: str = "router") -> dict:
     from itsobs_mesh.design import simple_design
     from itsobs_mesh.runtime.launcher import run_scenario
     from itsobs_mesh.scenario import load_scenario
@@ -315,6 +315,8 @@ def runtime_realtime(path: Path, steps: int) -> dict:
         "deadline_misses_total": sum(v or 0 for v in misses.values()),
         "deadline_misses_max_av": max(misses.items(), key=lambda kv: kv[1] or 0),
         "late_total": sum(row["late"] or 0 for row in s["per_av"].values()),
+        "decode_errors_total": sum(row["decode_errors"] or 0 for row in s["per_av"].values()),
+        "arc_steps": s["arcs"] * s["steps"],
         "world_overruns": s["world_overruns"],
         "agent_rss_mb_max": max(sampler.rss[n] for n in agents),
         "agent_rss_mb_mean": sum(sampler.rss[n] for n in agents) / len(agents),
@@ -347,6 +349,8 @@ def main(argv=None) -> int:
     p.add_argument("--scale", type=float, default=1.0, help="multiply the lockstep step counts")
     p.add_argument("--rt-steps", type=int, default=1200)
     p.add_argument("--json", metavar="FILE", help="also write all numbers here")
+    p.add_argument("--topology", choices=("router", "mesh"), default="router",
+                   help="topology of both the runtime and the bare round (default: the runtime's default)")
     a = p.parse_args(argv)
     import networkx as nx
 
@@ -355,17 +359,18 @@ def main(argv=None) -> int:
 
     out: dict = {}
     if a.only in (None, "lockstep"):
-        print("Lockstep: runtime vs bare Zenoh round (same processes, mesh, subscriptions, message sizes, clock)")
+        print(f"Lockstep ({a.topology}): runtime vs bare Zenoh round (same processes, topology, subscriptions, "
+              f"message sizes, clock); load average before: {os.getloadavg()[0]:.1f}")
         for name, steps in SCENARIOS.items():
             path = ROOT / "deploy" / "scenarios" / f"{name}.toml"
             steps = max(20, int(steps * a.scale))
             bare, rt = [], []
             last = None
             for _ in range(a.reps):
-                b = bare_round(path, steps)
+                b = bare_round(path, steps, a.topology)
                 if "steps_per_s" in b:
                     bare.append(b["steps_per_s"])
-                last = runtime_lockstep(path, steps)
+                last = runtime_lockstep(path, steps, a.topology)
                 rt.append(last["steps_per_s"])
             best_b, best_r = max(bare) if bare else float("nan"), max(rt)
             scn = load_scenario(path)
@@ -380,10 +385,11 @@ def main(argv=None) -> int:
                          "deliveries_per_step": last["deliveries_per_step"], "arcs": last["arcs"]}
     if a.only in (None, "realtime"):
         path = ROOT / "deploy" / "scenarios" / "highway-32.toml"
-        print(f"Realtime: highway-32, dt = 0.05 s, {a.rt_steps} steps")
+        print(f"Realtime: highway-32, dt = 0.05 s, {a.rt_steps} steps; load average before: {os.getloadavg()[0]:.1f}")
         r = runtime_realtime(path, a.rt_steps)
-        print(f"  deadline misses {r['deadline_misses_total']} (worst AV {r['deadline_misses_max_av']}), late messages "
-              f"{r['late_total']}, world overruns {r['world_overruns']}, wall {r['wall_s']:.1f} s")
+        print(f"  deadline misses {r['deadline_misses_total']} of {r['arc_steps']} arc-steps (worst AV "
+              f"{r['deadline_misses_max_av']}), late messages {r['late_total']}, decode errors "
+              f"{r['decode_errors_total']}, world overruns {r['world_overruns']}, wall {r['wall_s']:.1f} s")
         print(f"  agent RSS peak max {r['agent_rss_mb_max']} MB, mean {r['agent_rss_mb_mean']:.1f} MB (target <= 80); "
               f"world {r['world_rss_mb']} MB")
         print(f"  agent CPU mean {r['agent_cpu_s_mean']:.2f} s ({r['agent_cpu_pct_mean']:.1f} % of one core); "

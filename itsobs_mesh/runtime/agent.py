@@ -50,6 +50,7 @@ import numpy as np
 
 from itsobs_mesh.observer import Measurement, ObserverParams, observer_step
 from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime import faults as rfaults
 from itsobs_mesh.runtime.keys import Keys, check_id
 from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
 
@@ -62,7 +63,7 @@ log = logging.getLogger("itsobs_mesh.agent")
 OWNER_GRACE_S = 3.0  # the world's or launcher's token must stay away this long before the agent leaves
 LOCKSTEP_AHEAD = 2  # a neighbour may be at most this many steps ahead of our last completed step
 REALTIME_AHEAD = 50  # in realtime a slow agent may lag the others by this many steps
-STALE_KEEP = 4  # realtime: how many finished steps' late messages are recognised as "late"
+STALE_KEEP = REALTIME_AHEAD  # realtime: messages this many steps old are "late" (counted), older are errors
 
 
 @dataclass(frozen=True)
@@ -158,7 +159,12 @@ class Agent:
         self.launcher = launcher
         self.deadline_ms_nominal = setup.dt * 1000.0
         self.fault_seed = setup.seed
-        self.faults: FaultState | None = None  # None = nominal: every heard message is used
+        self.faults: FaultState | rfaults.FaultTimeline | None = None  # None = nominal: every heard message is used
+        self.timeline = rfaults.FaultTimeline()  # fed by ctl/fault and ctl/fault-state (runtime/faults.py)
+        self.fresh = False  # joined a running run (restart): no estimate of its own until it heard a neighbour
+        self._appeared: dict[str, float] = {}  # monotonic time each AV's token last appeared
+        self._t_tick = 0.0  # monotonic time the current step's tick arrived
+        self.absent_last: tuple[str, ...] = ()
         self.counters = Counters()
         self.inbox = _Inbox()
         self.stop = threading.Event()
@@ -184,8 +190,22 @@ class Agent:
             self.inbox.cond.notify_all()
 
     def on_control(self, command: codec.Control) -> None:
-        """Commands other than ``stop``; the fault injector of issue 6 extends this."""
-        log.info("agent %s: ignoring control command %r", self.me, command.command)
+        """Commands other than ``stop``: fault states (``ctl/fault``, ``ctl/fault-state``) go to the timeline."""
+        if command.command in rfaults.KINDS or command.command == rfaults.STATE:
+            if self.timeline.update(command):
+                self.set_faults(self.timeline)
+            return
+        if command.command != "event":
+            log.info("agent %s: ignoring control command %r", self.me, command.command)
+
+    def _waiting(self, step: int, got: dict) -> list[str]:
+        """In-neighbours whose message of ``step`` is still awaited: not heard yet, token present, not
+        paused or dead by the fault state, and present when this step's tick came (a neighbour that
+        rejoins mid-step did not get that tick)."""
+        faults = self.faults
+        return [j for j in self.in_nbrs if j not in got and self.live.is_alive("av", j)
+                and (not isinstance(faults, rfaults.FaultTimeline) or faults.waits_for(j, step))
+                and self._appeared.get(j, 0.0) <= self._t_tick]
 
     # ----------------------------------------------------------------- callbacks (Zenoh threads)
     def _bad(self, key: str, reason: str) -> None:
@@ -204,8 +224,19 @@ class Agent:
         except codec.CodecError as exc:
             self._bad(key, str(exc))
             return
+        faults = self.faults
+        delay = faults.delay_of((sender, self.me), m.step) if isinstance(faults, rfaults.FaultTimeline) else 0.0
+        if delay > 0:  # a delayed arc: the message reaches the step loop only after `delay` ms
+            t = threading.Timer(delay / 1000.0, self._accept, args=(key, sender, m))
+            t.daemon = True
+            t.start()
+            return
+        self._accept(key, sender, m)
+
+    def _accept(self, key: str, sender: str, m: codec.AvMessage) -> None:
         with self.inbox.cond:
-            ahead = LOCKSTEP_AHEAD if self.mode != "realtime" else REALTIME_AHEAD
+            # before its first tick (a restarted AV joining a running run) any step may be current
+            ahead = (LOCKSTEP_AHEAD if self.mode != "realtime" else REALTIME_AHEAD) if self.started else 1 << 40
             if m.step <= self.k:
                 if self.mode == "realtime" and m.step > self.k - STALE_KEEP:
                     with self._lock:
@@ -223,7 +254,7 @@ class Agent:
                     self.counters.received += 1
                 # wake the step loop only when this completes what it waits for (saves a context
                 # switch per neighbour message); liveliness changes and ticks wake it too
-                if m.step == self.k + 1 and all(j in got or not self.live.is_alive("av", j) for j in self.in_nbrs):
+                if m.step == self.k + 1 and not self._waiting(m.step, got):
                     self.inbox.cond.notify_all()
                 return
         self._bad(key, reason)
@@ -260,6 +291,8 @@ class Agent:
             self.on_control(c)
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        if alive and role == "av":
+            self._appeared[ident] = time.monotonic()
         if not alive and ((role == "world" and self.started) or (role == "launcher" and ident == self.launcher)):
             # a link can drop and come back (lease on a starved machine): leave only if it stays gone
             t = threading.Timer(OWNER_GRACE_S, self._owner_check, args=(role, ident))
@@ -295,7 +328,10 @@ class Agent:
             "av": self.me, "run": self.keys.run, "pid": os.getpid(), "step": self.k,
             "steps": self.steps_total, "mode": self.mode, "ready": self.ready(), "done": self.done,
             "in_neighbours": list(self.in_nbrs), "heard_last": list(self.heard_last),
-            "missed_last": list(self.missed_last), "certificate": self.params.certificate, **c,
+            "missed_last": list(self.missed_last), "absent_last": list(self.absent_last), "fresh": self.fresh,
+            "world_seen": bool(self.live and self.live.is_alive("world", "world")),
+            "present_nbrs": sorted(self.live.present("av") & (set(self.in_nbrs) | set(self.out_nbrs))) if self.live else [],
+            "fault_seq": self.timeline.seq, "certificate": self.params.certificate, **c,
         }
 
     # ----------------------------------------------------------------- the step loop
@@ -326,8 +362,9 @@ class Agent:
                 if r is not None:
                     return r
                 later = [s for s in self.inbox.sensors if s > step]
-                if later and self.mode == "realtime":
-                    # we fell behind the world's clock: skip to the oldest tick we still have
+                if later:
+                    # we fell behind the world's clock (realtime), missed ticks while paused, or join a
+                    # running run: skip to the oldest tick we still have
                     return None
                 cond.wait(0.2)
         return None
@@ -342,36 +379,45 @@ class Agent:
             if reading is None:
                 if self.stop.is_set():
                     break
-                with cond:  # realtime catch-up: jump to the oldest pending tick, keep our estimate
+                with cond:  # catch-up: jump to the oldest pending tick, keep our estimate
                     nxt = min(s for s in self.inbox.sensors if s > step)
                     skipped = nxt - step
                     self.k = nxt - 1
                     for s in [s for s in self.inbox.msgs if s <= self.k]:
                         del self.inbox.msgs[s]
+                if not self.started:  # joining a running run: start from the neighbours' estimates
+                    self.fresh = True
+                    log.warning("agent %s: joined the running run at step %d", self.me, nxt)
+                    continue
                 with self._lock:
                     self.counters.deadline_misses += skipped * len(self.in_nbrs)
                 log.warning("agent %s: behind the world's clock, skipped %d step(s) to %d", self.me, skipped, nxt)
                 continue
             t_recv = time.monotonic()
+            self._t_tick = t_recv
             self.started = True
             self.steps_total = reading.steps
             realtime = reading.deadline_ms > 0
             self.mode = "realtime" if realtime else "lockstep"
-            msg = codec.AvMessage(step, self.me, self.est, reading.measurement, time.time())
-            pub.put(codec.encode_av_message(msg))
-            with self._lock:
-                self.counters.published += 1
+            fresh = self.fresh
+            if not fresh:  # a fresh AV has no estimate yet: it publishes once it has one (below)
+                msg = codec.AvMessage(step, self.me, self.est, reading.measurement, time.time())
+                pub.put(codec.encode_av_message(msg))
+                with self._lock:
+                    self.counters.published += 1
 
             deadline = t_recv + (reading.deadline_ms / 1000.0 if realtime else self.stall_timeout)
             t2 = time.perf_counter()
             with cond:
                 while not self.stop.is_set():
                     got = self.inbox.msgs.get(step, {})
-                    waiting = [j for j in self.in_nbrs if j not in got and self.live.is_alive("av", j)]
+                    waiting = self._waiting(step, got)
                     if not waiting:
                         break
-                    if realtime and any(s > step for s in self.inbox.sensors):
-                        break  # the next tick is here: this step's deadline has passed
+                    if any(s > step + (0 if realtime else 1) for s in self.inbox.sensors):
+                        # realtime: the next tick is here, this step's deadline has passed; lockstep: a
+                        # tick two steps on means the world went on without us (we were paused)
+                        break
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
@@ -381,7 +427,7 @@ class Agent:
                 got = self.inbox.msgs.pop(step, {})
                 t3 = time.perf_counter()
                 faults, seed = self.faults, self.fault_seed
-            estimates: dict[int, np.ndarray] = {self.i: self.est}
+            estimates: dict[int, np.ndarray] = {} if fresh else {self.i: self.est}
             meas: dict[int, Measurement] = {}
             if reading.measurement is not None:
                 meas[self.i] = reading.measurement
@@ -390,7 +436,8 @@ class Agent:
             for j in self.in_nbrs:
                 m = got.get(j)
                 if m is None:
-                    if self.live.is_alive("av", j):
+                    if self.live.is_alive("av", j) and (not isinstance(faults, rfaults.FaultTimeline)
+                                                        or faults.waits_for(j, step)):
                         missed.append(j)
                     else:
                         n_gone += 1
@@ -403,7 +450,14 @@ class Agent:
                 if m.measurement is not None:
                     meas[jj] = m.measurement
                 heard.append(j)
-            self.est = observer_step(self.params, self.i, estimates, meas).posterior
+            if estimates:  # a fresh AV that heard nobody keeps waiting (as in simulate)
+                self.est = observer_step(self.params, self.i, estimates, meas).posterior
+                self.fresh = False
+            if fresh:  # its first message, now with an estimate (the others skip it at its restart step)
+                msg = codec.AvMessage(step, self.me, self.est, reading.measurement, time.time())
+                pub.put(codec.encode_av_message(msg))
+                with self._lock:
+                    self.counters.published += 1
             with cond:
                 self.k = step
                 for s in [s for s in self.inbox.msgs if s <= step]:
@@ -413,6 +467,7 @@ class Agent:
                 self.counters.wait_nbrs_s += t3 - t2
                 self.counters.work_s += (t2 - t1) + (time.perf_counter() - t3)
                 self.heard_last, self.missed_last = tuple(heard), tuple(missed)
+                self.absent_last = tuple(j for j in self.in_nbrs if j not in heard)
                 self.counters.skipped_gone += n_gone
                 self.counters.not_delivered += n_undelivered
                 if realtime:
