@@ -235,16 +235,18 @@ class Agent:
 
     def _accept(self, key: str, sender: str, m: codec.AvMessage) -> None:
         with self.inbox.cond:
-            # before its first tick (a restarted AV joining a running run) any step may be current
-            ahead = (LOCKSTEP_AHEAD if self.mode != "realtime" else REALTIME_AHEAD) if self.started else 1 << 40
-            if m.step <= self.k:
+            ahead = LOCKSTEP_AHEAD if self.mode != "realtime" else REALTIME_AHEAD
+            # an AV joining a running run (restart) judges steps by the newest tick it holds: the
+            # world's tick reaches it before the neighbours' messages of that step (same router link)
+            base = self.k if self.started or not self.inbox.sensors else max(self.inbox.sensors) - 1
+            if m.step <= base:
                 if self.mode == "realtime" and m.step > self.k - STALE_KEEP:
                     with self._lock:
                         self.counters.late += 1
                     return
                 reason = f"stale step {m.step} (this AV finished step {self.k})"
-            elif m.step > self.k + ahead:
-                reason = f"future step {m.step} (this AV finished step {self.k}, accepts up to {self.k + ahead})"
+            elif m.step > base + ahead:
+                reason = f"future step {m.step} (this AV finished step {self.k}, accepts up to {base + ahead})"
             elif sender in self.inbox.msgs.get(m.step, {}):
                 reason = f"duplicate message for step {m.step}"
             else:

@@ -54,6 +54,7 @@ import numpy as np
 from itsobs_mesh.scenario import Scenario, load_scenario
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent import AgentSetup, load_params, setup_logging
+from itsobs_mesh.runtime.faults import FaultCoordinator, FaultRequestError, ProcessOps, signal_child
 from itsobs_mesh.runtime.keys import Keys, new_run_id
 from itsobs_mesh.runtime.session import Liveliness, default_config, free_ports, make_config, open_session
 
@@ -300,11 +301,36 @@ def run_scenario(
             except codec.CodecError:
                 return
             latest["p"] = p
+            if coord is not None:
+                coord.on_progress(p.step)
             if on_progress is not None:
                 on_progress(p)
 
+        coord: FaultCoordinator | None = None
         prog_sub = session.declare_subscriber(keys.progress, on_progress_sample)
-        live = Liveliness(session, keys)
+        live = Liveliness(session, keys, lambda r, i, a: coord.on_alive(r, i, a) if coord is not None else None)
+        av_argv: dict[str, list[str]] = {}
+        av_child: dict[str, _Child] = {}
+        restarts: dict[str, int] = {}
+
+        def av_proc(av: str) -> _Child:
+            if av not in av_child:
+                raise FaultRequestError(f"AV {av} is not a process of this launcher (started with --external)")
+            return av_child[av]
+
+        def kill(av: str) -> None:
+            c = av_proc(av)
+            c.expected_exit = True
+            signal_child(c, signal.SIGKILL)
+
+        def respawn(av: str) -> None:
+            av_proc(av)
+            restarts[av] = restarts.get(av, 0) + 1
+            av_child[av] = children.spawn(f"av-{av}-restart{restarts[av]}", av_argv[av])
+
+        ops = ProcessOps(kill=kill, pause=lambda av: av_proc(av).signal_group(signal.SIGSTOP),
+                         resume=lambda av: av_proc(av).signal_group(signal.SIGCONT), respawn=respawn)
+        coord = FaultCoordinator(scn, keys, session, live, ops, mode)
         token = session.liveliness().declare_token(keys.alive("launcher", launcher_id))
         try:
             if on_started is not None:
@@ -316,9 +342,10 @@ def run_scenario(
                 wargs += ["--seed", str(seed)]
             children.spawn("world", wargs)
             for i, a in enumerate(spawned, start=2):
-                children.spawn(f"av-{a}", [*_module_argv("agent"), "--setup", str(setup_file), "--id", a,
-                                           "--stall-timeout", str(stall_timeout),
-                                           "--join-timeout", str(join_timeout + 30.0), *common, *net_args(i)])
+                av_argv[a] = [*_module_argv("agent"), "--setup", str(setup_file), "--id", a,
+                              "--stall-timeout", str(stall_timeout),
+                              "--join-timeout", str(join_timeout + 30.0), *common, *net_args(i)]
+                av_child[a] = children.spawn(f"av-{a}", av_argv[a])
             for i, e in enumerate(extra, start=2 + len(spawned)):
                 targets = list(connect) or (ep[:i] if topology == "mesh" else [ep[0]])
                 argv = []
@@ -347,6 +374,7 @@ def run_scenario(
                 on_ready({"run_id": run_id, "endpoints": ep, "workdir": str(workdir),
                           "pids": {c.name: c.proc.pid for c in children.items}})
             session.put(keys.ctl("run"), codec.encode_control(codec.Control("start")))
+            coord.started = True
             limit = run_timeout if run_timeout is not None else (
                 join_timeout + 30.0 + steps * (scn.dt * 1.5 if mode == "realtime" else 0.5))
             t_end = time.monotonic() + limit
@@ -354,6 +382,7 @@ def run_scenario(
             last_start = time.monotonic()
             while world.poll() is None:
                 _raise_if_crashed(children, skip=(world,))
+                coord.poll()  # fault requests (inject, the world's schedule) and liveliness changes
                 p = latest["p"]
                 if p is None and time.monotonic() - last_start > 1.0:  # a start sent too early is repeated
                     session.put(keys.ctl("run"), codec.encode_control(codec.Control("start")))
@@ -362,7 +391,10 @@ def run_scenario(
                     break
                 if time.monotonic() > t_end:
                     raise RunError(f"run {run_id}: not done within {limit:.0f} s (at step {p.step if p else 0})")
-                time.sleep(0.05)
+                time.sleep(0.01)
+            coord.poll()
+            coord.done = True
+            coord.resume_all()  # a paused AV must be able to exit
             statuses = query_status(session, keys, timeout=2.0)
             world.expected_exit = True
             for c in children.items:
@@ -375,6 +407,7 @@ def run_scenario(
             if progress is True and sys.stderr.isatty():
                 sys.stderr.write("\n")
             result = _assemble(result_file, statuses, scn, params, spawned, external)
+            result.summary.update(coord.summary(result.mse, scn.av_ids, result.summary["steps"]))
             failed = False
             return result
         except KeyboardInterrupt:
@@ -387,6 +420,7 @@ def run_scenario(
                 except Exception:
                     pass
             token.undeclare()
+            coord.close()
             live.close()
             prog_sub.undeclare()
     finally:

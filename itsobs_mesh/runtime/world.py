@@ -43,6 +43,7 @@ from itsobs_mesh.metrics import steady_state
 from itsobs_mesh.scenario import Scenario, load_scenario
 from itsobs_mesh.world import World
 from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime import faults as rfaults
 from itsobs_mesh.runtime.agent import OWNER_GRACE_S, install_signal_handlers, quiet_gc, setup_logging
 from itsobs_mesh.runtime.keys import Keys
 from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
@@ -96,6 +97,9 @@ class WorldProcess:
         self.done = False
         self.exit_reason = ""
         self.live: Liveliness | None = None
+        self.faults = rfaults.WorldFaults(scenario.faults, keys)  # the [[fault]] schedule and fault states
+        self.appeared_step: dict[str, int] = {}  # the world's step when each AV's token last appeared
+        self.session = None
 
     # ----------------------------------------------------------------- callbacks
     def _record(self, key: str, leaf: str, payload: bytes) -> None:
@@ -113,12 +117,13 @@ class WorldProcess:
             self._bad(key, f"step {s} out of range for a {leaf} message of a {self.steps}-step run")
             return
         with self.cond:
-            self.est[s - 1, self.idx[av]] = m.estimate
+            if not (leaf == "msg" and self.faults.fresh_step(av, s)):  # a restarted AV's first message
+                self.est[s - 1, self.idx[av]] = m.estimate  # carries the estimate of step s, not s-1
             if leaf == "msg":
                 self.per_step_msgs[s] += 1
                 self.latest[av] = max(self.latest[av], s)
-                if self.mode == "lockstep" and s == self.k and self.per_step_msgs[s] >= len(self.live.present("av")):
-                    self.cond.notify_all()  # possibly the last one the barrier waits for
+                if self.mode == "lockstep" and s == self.k and not self._waiting(s):
+                    self.cond.notify_all()  # the last one the barrier waits for
             else:
                 self.finals.add(av)
                 self.cond.notify_all()
@@ -140,6 +145,8 @@ class WorldProcess:
         except codec.CodecError as exc:
             self._bad(str(sample.key_expr), str(exc))
             return
+        if c.command in rfaults.KINDS or c.command == rfaults.STATE:
+            self.faults.update(c)  # the barrier must not wait for a paused or dead AV
         if c.command == "start":
             self.started.set()
         elif c.command == "stop":
@@ -149,6 +156,9 @@ class WorldProcess:
             self.cond.notify_all()
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        if alive and role == "av":
+            with self.cond:
+                self.appeared_step[ident] = self.k
         if not alive and role == "launcher" and ident == self.launcher:
             t = threading.Timer(OWNER_GRACE_S, self._launcher_check, args=(ident,))
             t.daemon = True
@@ -175,8 +185,13 @@ class WorldProcess:
         return tuple(a for a in self.ids if a in present)
 
     def mse_series(self) -> np.ndarray:
-        d = self.est - self.truth[:, None, :]
-        return (d**2).mean(axis=2)  # NaN where an estimate never arrived
+        """metrics.mse of every (step, AV); NaN where an estimate never arrived."""
+        out = np.full(self.est.shape[:2], np.nan)
+        for k in range(self.est.shape[0]):
+            for a in range(self.n):
+                if np.isfinite(self.est[k, a, 0]):
+                    out[k, a] = mse_of(self.est[k, a], self.truth[k])
+        return out
 
     def worst_mse(self) -> float:
         with self.cond:
@@ -220,6 +235,7 @@ class WorldProcess:
     # ----------------------------------------------------------------- the run
     def run(self, session) -> int:
         keys = self.keys
+        self.session = session
         subs = [session.declare_subscriber(keys.all_msgs, self._on_msg),
                 session.declare_subscriber(keys.all_finals, self._on_final),
                 session.declare_subscriber(keys.all_ctl, self._on_ctl)]
@@ -331,6 +347,8 @@ class WorldProcess:
                         return
                 elif wait < -0.5 * dt:
                     self.overruns += 1
+            if k in self.faults.schedule:  # executed by the launcher, announced before the tick
+                self.faults.apply_due(self.session, k)
             self._publish(nxt, sensor_pubs, truth_pub)
             if k < self.steps:
                 nxt = self._prepare_step()
@@ -342,8 +360,7 @@ class WorldProcess:
         deadline = time.monotonic() + self.stall_timeout
         with self.cond:
             while not self.stop.is_set():
-                present = self.live.present("av")
-                waiting = [a for a in self.ids if a in present and self.latest[a] < k]
+                waiting = self._waiting(k)
                 if not waiting:
                     return
                 left = deadline - time.monotonic()
@@ -353,6 +370,13 @@ class WorldProcess:
                                 self.stall_timeout)
                     return
                 self.cond.wait(min(left, 0.2))
+
+    def _waiting(self, k: int) -> list[str]:
+        """AVs whose message of step k the lockstep barrier waits for: token present, not paused or
+        dead by the fault state, present before tick k was published, not heard yet (call under cond)."""
+        present = self.live.present("av")
+        return [a for a in self.ids if a in present and self.latest[a] < k and not self.faults.silent(a, k)
+                and self.appeared_step.get(a, -1) < k]
 
     def _collect_finals(self, timeout: float = 5.0) -> None:
         """After the last step, wait (bounded) for every live AV's final posterior."""
