@@ -551,6 +551,30 @@ def _cmd_status(args) -> int:
     return run_status(args)
 
 
+def _add_inject(sub) -> None:
+    p = sub.add_parser("inject", help="inject a fault into a running run (acknowledged by its launcher)")
+    p.add_argument("--run", "--run-id", dest="run", required=True, help="run id (the launcher prints it)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="tcp/HOST:PORT of the run's launcher (or a router of the run), repeatable")
+    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--timeout", type=float, default=40.0, help="seconds to wait for the launcher's acknowledgement")
+    p.add_argument("--direction", choices=("both", "forward"), default=None,
+                   help="link faults: both arcs (default in undirected networks) or only U -> V")
+    p.add_argument("--json", action="store_true", help="print the launcher's reply as JSON")
+    p.add_argument("kind", choices=("link-down", "link-up", "kill", "pause", "resume", "restart", "loss", "delay",
+                                    "partition", "heal"))
+    p.add_argument("args", nargs="*", metavar="ARG",
+                   help="kill|pause|resume|restart AV; link-down|link-up U V; loss U V P; delay U V MS; "
+                        "partition|heal AV AV...")
+    p.set_defaults(func=_cmd_inject)
+
+
+def _cmd_inject(args) -> int:
+    from itsobs_mesh.runtime.faults import run_inject
+
+    return run_inject(args)
+
+
 # ---------------------------------------------------------------------- router
 
 
@@ -584,6 +608,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_agent(sub)
     _add_status(sub)
+    _add_inject(sub)
     _add_augment(sub)
     _add_view(sub)
     _add_report(sub)

@@ -586,6 +586,13 @@ def run_main(argv: Sequence[str] | None = None) -> int:
     return run_command(p.parse_args(argv))
 
 
+def _announce(info: dict) -> None:
+    print(f"itsobs-mesh run: run id {info['run_id']}; status/faults from another terminal:\n"
+          f"  itsobs-mesh status --run {info['run_id']} --connect {info['endpoints'][0]}\n"
+          f"  itsobs-mesh inject --run {info['run_id']} --connect {info['endpoints'][0]} KIND ARGS...",
+          file=sys.stderr, flush=True)
+
+
 def run_command(args: argparse.Namespace) -> int:
     setup_logging()
     stop_signal = {"sig": None}
@@ -599,7 +606,8 @@ def run_command(args: argparse.Namespace) -> int:
         res = run_scenario(args.scenario, mode=args.mode, steps=args.steps, seed=args.seed, run_id=args.run_id,
                            design=args.design, zenoh_config=args.zenoh_config, connect=args.connect,
                            external=[a for a in args.external.split(",") if a], progress=True,
-                           join_timeout=args.join_timeout, topology=getattr(args, "topology", "router"))
+                           join_timeout=args.join_timeout, topology=getattr(args, "topology", "router"),
+                           on_started=_announce)
     except KeyboardInterrupt:
         print("\nitsobs-mesh run: interrupted, every process stopped", file=sys.stderr)
         return 130
