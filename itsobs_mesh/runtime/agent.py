@@ -141,7 +141,7 @@ class _Inbox:
 
 class Agent:
     def __init__(self, setup: AgentSetup, me: str, keys: Keys, stall_timeout: float = 10.0,
-                 launcher: str | None = None):
+                 launcher: str | None = None, rejoin: bool = False):
         self.setup = setup
         self.me = check_id(me)
         if me not in setup.av_ids:
@@ -162,6 +162,7 @@ class Agent:
         self.faults: FaultState | rfaults.FaultTimeline | None = None  # None = nominal: every heard message is used
         self.timeline = rfaults.FaultTimeline()  # fed by ctl/fault and ctl/fault-state (runtime/faults.py)
         self.fresh = False  # joined a running run (restart): no estimate of its own until it heard a neighbour
+        self.rejoin = rejoin  # started into a running run: before its first tick any step may be current
         self._appeared: dict[str, float] = {}  # monotonic time each AV's token last appeared
         self._t_tick = 0.0  # monotonic time the current step's tick arrived
         self.absent_last: tuple[str, ...] = ()
@@ -238,7 +239,12 @@ class Agent:
             ahead = LOCKSTEP_AHEAD if self.mode != "realtime" else REALTIME_AHEAD
             # an AV joining a running run (restart) judges steps by the newest tick it holds: the
             # world's tick reaches it before the neighbours' messages of that step (same router link)
+            # (and the neighbours' messages can even precede its own tick, which the world puts per AV)
             base = self.k if self.started or not self.inbox.sensors else max(self.inbox.sensors) - 1
+            if self.rejoin and not self.started and not self.inbox.sensors:
+                base = max(0, m.step - 1)  # no tick yet: keep the newest few steps only
+                for s in [s for s in self.inbox.msgs if s < m.step - LOCKSTEP_AHEAD]:
+                    del self.inbox.msgs[s]
             if m.step <= base:
                 if self.mode == "realtime" and m.step > self.k - STALE_KEEP:
                     with self._lock:
@@ -511,6 +517,7 @@ def add_agent_arguments(p: argparse.ArgumentParser) -> None:
                         "which can take minutes for large scenarios; use the same design as the rest of the run)")
     p.add_argument("--setup", metavar="FILE", help=argparse.SUPPRESS)  # launcher's private hand-over
     p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)  # exit when this launcher's token goes
+    p.add_argument("--rejoin", action="store_true", help=argparse.SUPPRESS)  # launcher's restart of a running AV
     p.add_argument("--stall-timeout", type=float, default=10.0,
                    help="lockstep: seconds to wait for a live but silent neighbour before going on without it")
     p.add_argument("--join-timeout", type=float, default=120.0,
@@ -569,7 +576,7 @@ def run_agent(args: argparse.Namespace) -> int:
         else:
             raise ValueError("--scenario FILE is required")
         keys = Keys(args.run or setup.name)
-        agent = Agent(setup, args.av_id, keys, args.stall_timeout, args.launcher)
+        agent = Agent(setup, args.av_id, keys, args.stall_timeout, args.launcher, getattr(args, "rejoin", False))
         conf = make_config(args.listen, args.connect, args.zenoh_config)
     except (ValueError, OSError) as exc:
         print(f"itsobs-mesh {prog}: error: {exc}", file=sys.stderr)

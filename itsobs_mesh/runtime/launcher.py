@@ -326,7 +326,7 @@ def run_scenario(
         def respawn(av: str) -> None:
             av_proc(av)
             restarts[av] = restarts.get(av, 0) + 1
-            av_child[av] = children.spawn(f"av-{av}-restart{restarts[av]}", av_argv[av])
+            av_child[av] = children.spawn(f"av-{av}-restart{restarts[av]}", [*av_argv[av], "--rejoin"])
 
         ops = ProcessOps(kill=kill, pause=lambda av: av_proc(av).signal_group(signal.SIGSTOP),
                          resume=lambda av: av_proc(av).signal_group(signal.SIGCONT), respawn=respawn)
