@@ -1,0 +1,238 @@
+"""Fault injection on real processes over Zenoh (issue 6): loopback, unique ports, bounded timeouts.
+
+Runs are short (300–500 steps) with the scenarios' faults moved accordingly (tmp scenarios).  In
+lockstep a scheduled fault is applied exactly at its step, so those runs reproduce ``simulate``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from itsobs_mesh.design import simple_design
+from itsobs_mesh.metrics import hdv_errors
+from itsobs_mesh.runtime.agent import default_design
+from itsobs_mesh.runtime.launcher import run_scenario
+from itsobs_mesh.scenario import load_scenario
+from itsobs_mesh.simulate import simulate
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+SCN = ROOT / "deploy" / "scenarios"
+
+
+def _shortened(tmp_path: Path, name: str, steps: int, faults: str | None = None, extra: str = "") -> Path:
+    """The shipped scenario with fewer steps; ``faults`` (TOML) replaces its [[fault]] entries."""
+    text = (SCN / f"{name}.toml").read_text()
+    text = re.sub(r"(?m)^steps = \d+", f"steps = {steps}", text)
+    if faults is not None:
+        head = text.split("[[fault]]")[0]
+        text = head.rstrip() + "\n\n" + faults.strip() + "\n"
+    out = tmp_path / f"{name}-{steps}.toml"
+    out.write_text(text + extra)
+    return out
+
+
+def _run(path: Path, design, **kw):
+    kw.setdefault("join_timeout", 60)
+    kw.setdefault("run_timeout", 150)
+    return run_scenario(path, design=design, **kw)
+
+
+def _same(res, sim, avs_cols=None, upto=None):
+    a = res.estimates if avs_cols is None else res.estimates[:, avs_cols]
+    b = sim.estimates if avs_cols is None else sim.estimates[:, avs_cols]
+    if upto is not None:
+        a, b = a[:upto], b[:upto]
+    assert np.array_equal(np.isfinite(a), np.isfinite(b)), "estimates missing at different steps than in simulate"
+    diff = np.nanmax(np.abs(a - b))
+    assert diff <= 1e-9, f"max |runtime - simulate| = {diff:.3g}"
+
+
+def test_fig4_link_bc_down_all_bounded_and_equal_to_simulate(tmp_path):
+    path = _shortened(tmp_path, "paper-fig4-link-bc", 300,
+                      '[[fault]]\nat = 150\nkind = "link-down"\nlink = ["b", "c"]')
+    scn = load_scenario(path)
+    design = default_design(scn)
+    res = _run(path, design)
+    _same(res, simulate(scn, design=design))
+    s = res.summary
+    assert [e["event"] for e in s["events"]] == ["link-down b<->c"] and s["events"][0]["step"] == 150
+    assert [(p["start_step"], p["end_step"]) for p in s["phases"]] == [(1, 149), (150, 300)]
+    assert s["phases"][1]["events"] == ["link-down b<->c"]
+    for av, row in s["phases"][1]["per_av"].items():
+        assert row["bounded"], (av, row)
+    assert s["alarms"] == []  # a-c keeps the network strongly connected: no HDV is lost
+    assert s["per_av"]["b"]["received"] < s["per_av"]["a"]["received"] + 150  # b stopped hearing c
+    assert s["phases"] == simulate(scn, design=design).summary()["phases"]
+
+
+def test_fig5_kill_b_survivors_bounded_renormalised(tmp_path):
+    path = _shortened(tmp_path, "paper-fig5-av-b", 300, '[[fault]]\nat = 150\nkind = "kill"\nav = "b"')
+    scn = load_scenario(path)
+    design = default_design(scn)
+    res = _run(path, design)
+    sim = simulate(scn, design=design)
+    _same(res, sim, avs_cols=[0, 2, 3])  # a, c, d: exactly simulate's renormalised observer
+    _same(res, sim, avs_cols=[1], upto=149)  # b until its last published estimate
+    assert np.all(np.isnan(res.estimates[150:, 1])), "a killed AV published estimates"
+    s = res.summary
+    assert sorted(s["agents_reporting"]) == ["a", "c", "d"]
+    for av in ("a", "c"):  # b's in-neighbours at the end: b is absent, the rest heard
+        st = res.statuses[av]
+        assert "b" in st["absent_last"] and "b" not in st["heard_last"], st
+        assert st["heard_last"], st
+    last = s["phases"][-1]
+    assert last["events"] == ["kill b"] and last["per_av"]["b"]["mse_mean"] is None
+    for av in ("a", "c", "d"):
+        assert last["per_av"][av]["bounded"], (av, last)
+
+
+def test_cd_failure_alarm_names_abc_error_grows_and_recovers(tmp_path):
+    path = _shortened(tmp_path, "cd-failure", 500, """
+[[fault]]
+at = 150
+kind = "link-down"
+link = ["c", "d"]
+
+[[fault]]
+at = 300
+kind = "link-up"
+link = ["c", "d"]
+""")
+    scn = load_scenario(path)
+    design = default_design(scn)
+    res = _run(path, design)
+    _same(res, simulate(scn, design=design))
+    s = res.summary
+    assert s["alarms"] == [{"step": 150, "hdv": "hdv1", "avs": ["a", "b", "c"], "cleared_step": 300},
+                           {"step": 150, "hdv": "hdv2", "avs": ["d"], "cleared_step": 300}]
+    err = np.array([[hdv_errors(res.estimates[k, i], res.truth[k], 2)[0] for i in range(4)]
+                    for k in range(res.truth.shape[0])])  # HDV-1 error per step and AV
+    for i, av in enumerate("abc"):
+        before = err[100:150, i].mean()
+        during = err[250:300, i].mean()
+        after = err[450:, i].mean()
+        assert during > 10 * before, (av, before, during)  # unobservable: the error grows
+        assert after < 3 * before, (av, before, after)  # repaired: back to the pre-fault level
+    assert err[250:300, 3].mean() < 3 * err[100:150, 3].mean()  # d still measures HDV 1 itself
+    assert s["alarms"] == simulate(scn, design=design).summary()["alarms"]
+
+
+def test_kill_then_restart_reconverges(tmp_path):
+    path = _shortened(tmp_path, "paper-fig5-av-b", 450, """
+[[fault]]
+at = 150
+kind = "kill"
+av = "b"
+
+[[fault]]
+at = 250
+kind = "restart"
+av = "b"
+""")
+    scn = load_scenario(path)
+    design = default_design(scn)
+    res = _run(path, design)
+    sim = simulate(scn, design=design)
+    _same(res, sim, avs_cols=[0, 2, 3])
+    _same(res, sim, avs_cols=[1], upto=149)
+    np.testing.assert_allclose(res.estimates[250:, 1], sim.estimates[250:, 1], rtol=0, atol=1e-9)
+    s = res.summary
+    assert sorted(s["agents_reporting"]) == ["a", "b", "c", "d"]
+    assert [e["event"] for e in s["events"]] == ["kill b", "restart b"]
+    b_before = res.mse[50:149, 1].mean()  # (b's estimate of step 149 was never published)
+    b_after = res.mse[350:, 1].mean()
+    assert b_after < 3 * b_before, (b_before, b_after)
+    assert s["phases"][-1]["per_av"]["b"]["bounded"]
+
+
+def test_loss_on_every_link_of_platoon16_keeps_every_mse_bounded(tmp_path):
+    base = load_scenario(SCN / "platoon-16.toml")
+    links = base.network.links
+    faults = "\n".join(f'[[fault]]\nat = 1\nkind = "loss"\nlink = ["{u}", "{v}"]\np = 0.05\n' for u, v in links)
+    path = _shortened(tmp_path, "platoon-16", 300, faults)
+    scn = load_scenario(path)
+    design = simple_design(scn)  # certified local-Kalman design (the default design takes ~25 s here)
+    res = _run(path, design, run_timeout=200)
+    sim = simulate(scn, design=design)
+    _same(res, sim)  # the same messages are lost (seeded hash of step and arc) as in simulate
+    s = res.summary
+    dropped = sum(st["not_delivered"] for st in res.statuses.values())
+    expected = 2 * len(links) * 300 * 0.05
+    assert 0.6 * expected < dropped < 1.4 * expected, (dropped, expected)
+    for av, row in s["phases"][-1]["per_av"].items():
+        assert row["bounded"], (av, row)
+    free = simulate(dataclasses.replace(scn, faults=()), design=design)
+    ratio = np.nanmean(res.mse[150:]) / np.nanmean(free.mse[150:])
+    print(f"platoon-16, 5% loss on every arc: mean MSE ratio to the loss-free run = {ratio:.3f}")
+
+
+def _inject(run_id: str, endpoint: str, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "itsobs_mesh", "inject", "--run", run_id, "--connect", endpoint, *args],
+                          capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def test_realtime_pause_detected_others_go_on_resume_catches_up_and_inject_errors(tmp_path):
+    path = _shortened(tmp_path, "paper-fig1", 300)
+    scn = load_scenario(path)
+    design = default_design(scn)
+    info: dict = {}
+    step = {"k": 0}
+    results: dict = {}
+
+    def driver():
+        try:
+            while "ep" not in info or step["k"] < 60:
+                time.sleep(0.05)
+            run_id, ep = info["run"], info["ep"]
+            results["unknown"] = _inject(run_id, ep, "kill", "zz")
+            results["nolink"] = _inject(run_id, ep, "link-down", "b", "d")
+            results["pause"] = _inject(run_id, ep, "pause", "b")
+            time.sleep(3.0)
+            results["resume"] = _inject(run_id, ep, "resume", "b")
+        except Exception as exc:  # reported by the assertions below
+            results["error"] = exc
+
+    t = threading.Thread(target=driver, daemon=True)
+    t.start()
+    res = _run(path, design, mode="realtime",
+               on_started=lambda i: info.update(run=i["run_id"], ep=i["endpoints"][0]),
+               progress=lambda p: step.update(k=p.step))
+    t.join(30)
+    assert "error" not in results, results.get("error")
+    u = results["unknown"]
+    assert u.returncode == 2 and "unknown AV 'zz'" in u.stderr, (u.returncode, u.stderr)
+    n = results["nolink"]
+    assert n.returncode == 2 and "no link b -> d" in n.stderr, (n.returncode, n.stderr)
+    for k in ("pause", "resume"):
+        assert results[k].returncode == 0, results[k].stderr
+    s = res.summary
+    kinds = [e["kind"] for e in s["events"]]
+    assert kinds.count("pause") == 1 and kinds.count("resume") == 1, s["events"]  # the refused ones changed nothing
+    det = [d for d in s["detections"] if d["av"] == "b"]
+    assert det and det[0]["detected_s"] <= 2.0, s["detections"]  # liveliness lease ~1 s
+    k_pause = next(e["step"] for e in s["events"] if e["kind"] == "pause")
+    k_resume = next(e["step"] for e in s["events"] if e["kind"] == "resume")
+    assert k_resume - k_pause >= 40
+    window = slice(k_pause + 5, k_resume - 5)
+    for i, av in enumerate("abcd"):
+        have = np.isfinite(res.estimates[window, i, 0]).mean()
+        if av == "b":
+            assert have < 0.5, have  # paused: it sends nothing (a gap in its series)
+        else:
+            assert have > 0.9, (av, have)  # the others do not stall
+    assert np.isfinite(res.estimates[-30:, 1, 0]).mean() > 0.8  # b caught up after resume
+    assert res.statuses["b"]["step"] == 300
+    assert s["phases"][-1]["per_av"]["b"]["bounded"]
