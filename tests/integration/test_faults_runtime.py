@@ -236,3 +236,47 @@ def test_realtime_pause_detected_others_go_on_resume_catches_up_and_inject_error
     assert np.isfinite(res.estimates[-30:, 1, 0]).mean() > 0.8  # b caught up after resume
     assert res.statuses["b"]["step"] == 300
     assert s["phases"][-1]["per_av"]["b"]["bounded"]
+
+
+def test_delay_partition_heal_and_one_way_link_reproduce_simulate(tmp_path):
+    path = _shortened(tmp_path, "paper-fig1", 300, """
+[[fault]]
+at = 40
+kind = "delay"
+link = ["a", "b"]
+direction = "forward"
+ms = 80.0
+
+[[fault]]
+at = 80
+kind = "delay"
+link = ["a", "b"]
+direction = "forward"
+ms = 0.0
+
+[[fault]]
+at = 120
+kind = "partition"
+avs = ["a", "b"]
+
+[[fault]]
+at = 180
+kind = "heal"
+avs = ["a", "b"]
+
+[[fault]]
+at = 220
+kind = "link-down"
+link = ["d", "c"]
+direction = "forward"
+""")
+    scn = load_scenario(path)
+    design = default_design(scn)
+    res = _run(path, design)
+    sim = simulate(scn, design=design)
+    _same(res, sim)  # delay >= dt never arrives in time; the partition cuts a-c, b-c; d -> c only
+    s = res.summary
+    assert s["alarms"] == sim.summary()["alarms"] and s["alarms"], s["alarms"]
+    assert {a["step"] for a in s["alarms"]} >= {120}
+    assert [e["step"] for e in s["events"] if e["kind"] not in ("alarm", "alarm-cleared")] == [40, 80, 120, 180, 220]
+    assert res.statuses["b"]["not_delivered"] >= 40  # a's delayed messages of steps 40..79
