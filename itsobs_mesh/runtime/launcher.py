@@ -223,8 +223,6 @@ def run_scenario(
     has ``run_id``, ``endpoints`` (the launcher's first; agents started by hand connect to it),
     ``workdir`` and, for ``on_ready``, the children's ``pids``.
     """
-    import zenoh
-
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: expected one of {', '.join(MODES)}")
     if topology not in TOPOLOGIES:
@@ -237,7 +235,6 @@ def run_scenario(
     unknown = sorted(set(external) - set(scn.av_ids))
     if unknown:
         raise ValueError(f"--external: {', '.join(unknown)} not AVs of {scn.name} ({', '.join(scn.av_ids)})")
-    zenoh.init_log_from_env_or("warn")
     workdir = Path(tempfile.mkdtemp(prefix=f"itsobs-{run_id}-"))
     os.chmod(workdir, 0o700)
     setup_file = workdir / "agent-setup.pkl"
@@ -522,9 +519,7 @@ def add_status_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_status(args: argparse.Namespace) -> int:
-    import zenoh
-
-    zenoh.init_log_from_env_or("error")
+    # no zenoh.init_log_*: Zenoh's log lines go to stdout, which carries the table or the JSON
     keys = Keys(args.run)
     if not args.connect and args.zenoh_config is None:
         print("itsobs-mesh status: error: give --connect tcp/HOST:PORT of a process of the run (or --zenoh-config)",
@@ -595,6 +590,10 @@ def _announce(info: dict) -> None:
 
 def run_command(args: argparse.Namespace) -> int:
     setup_logging()
+    if not args.json:  # Zenoh logs to stdout: keep `--json` output parseable
+        import zenoh
+
+        zenoh.init_log_from_env_or("warn")
     stop_signal = {"sig": None}
 
     def on_term(signum, _frame):

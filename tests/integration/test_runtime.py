@@ -195,11 +195,11 @@ def test_status_command_queries_every_live_agent():
         t.start()
         threads.append(t)
 
-    res = run_scenario(FIG1, mode="realtime", steps=120, on_ready=on_ready, join_timeout=60, run_timeout=120)
+    res = run_scenario(FIG1, mode="realtime", steps=400, on_ready=on_ready, join_timeout=60, run_timeout=120)
     for t in threads:
         t.join(60)
     j = results["json"]
-    assert j.returncode == 0, j.stderr
+    assert j.returncode == 0 and j.stdout.strip(), (j.returncode, j.stdout, j.stderr)
     st = json.loads(j.stdout)
     assert sorted(st) == ["a", "b", "c", "d"]
     assert st["c"]["in_neighbours"] == ["a", "b", "d"] and st["a"]["ready"] is True
@@ -208,7 +208,7 @@ def test_status_command_queries_every_live_agent():
     assert table.returncode == 0, table.stderr
     lines = table.stdout.splitlines()
     assert lines[0].split()[:3] == ["av", "step", "steps"] and [ln.split()[0] for ln in lines[1:5]] == ["a", "b", "c", "d"]
-    assert res.summary["mode"] == "realtime" and res.summary["steps"] == 120
+    assert res.summary["mode"] == "realtime" and res.summary["steps"] == 400
 
 
 def test_status_of_an_unknown_run_fails_cleanly():
