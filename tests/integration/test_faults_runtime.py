@@ -56,7 +56,12 @@ def _same(res, sim, avs_cols=None, upto=None):
         a, b = a[:upto], b[:upto]
     assert np.array_equal(np.isfinite(a), np.isfinite(b)), "estimates missing at different steps than in simulate"
     diff = np.nanmax(np.abs(a - b))
-    assert diff <= 1e-9, f"max |runtime - simulate| = {diff:.3g}"
+    if not diff <= 1e-9:
+        first = np.argwhere(np.abs(a - b) > 1e-9)[0]
+        counters = {av: {k: st.get(k) for k in ("stalls", "deadline_misses", "decode_errors", "skipped_gone", "late")}
+                    for av, st in res.statuses.items()}
+        raise AssertionError(f"max |runtime - simulate| = {diff:.3g}, first at (step, AV) {tuple(first[:2])}; "
+                             f"agents' counters {counters}; world stalls {res.summary.get('world_stalls')}")
 
 
 def test_fig4_link_bc_down_all_bounded_and_equal_to_simulate(tmp_path):
