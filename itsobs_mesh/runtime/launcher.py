@@ -235,9 +235,6 @@ def run_scenario(
     unknown = sorted(set(external) - set(scn.av_ids))
     if unknown:
         raise ValueError(f"--external: {', '.join(unknown)} not AVs of {scn.name} ({', '.join(scn.av_ids)})")
-    if scn.faults:
-        print(f"itsobs-mesh run: warning: {scn.source} schedules {len(scn.faults)} fault(s); this runtime does not "
-              f"apply [[fault]] entries yet (fault injection is issue 6): the run is nominal", file=sys.stderr)
     workdir = Path(tempfile.mkdtemp(prefix=f"itsobs-{run_id}-"))
     os.chmod(workdir, 0o700)
     setup_file = workdir / "agent-setup.pkl"
@@ -472,7 +469,6 @@ def _assemble(result_file: Path, statuses: dict, scn: Scenario, params, spawned,
             delivered += st["received"]
     arcs = int(params.hears.sum() - params.n)
     summary.update({
-        "scheduled_faults_ignored": len(scn.faults),
         "agents_reporting": sorted(statuses),
         "deliveries_per_step": delivered / steps,
         "arcs": arcs,
