@@ -285,3 +285,30 @@ direction = "forward"
     assert {a["step"] for a in s["alarms"]} >= {120}
     assert [e["step"] for e in s["events"] if e["kind"] not in ("alarm", "alarm-cleared")] == [40, 80, 120, 180, 220]
     assert res.statuses["b"]["not_delivered"] >= 40  # a's delayed messages of steps 40..79
+
+
+def test_recorder_logs_the_runtime_faults_and_alarms(tmp_path):
+    from itsobs_mesh.runtime import recording as R
+    from itsobs_mesh.runtime.recorder import launcher_extra
+
+    path = _shortened(tmp_path, "cd-failure", 300, """
+[[fault]]
+at = 100
+kind = "link-down"
+link = ["c", "d"]
+
+[[fault]]
+at = 200
+kind = "link-up"
+link = ["c", "d"]
+""")
+    out = tmp_path / "run.rrd"
+    res = _run(path, default_design(load_scenario(path)), extra=[launcher_extra(out)])
+    rec = R.read_recording(out)
+    assert [(e.step, e.kind) for e in rec.events if e.boundary] == [(100, "link-down"), (200, "link-up")]
+    alarms = [(e.step, e.kind, e.target) for e in rec.events if e.kind.startswith("alarm")]
+    assert (100, "alarm", "hdv1") in alarms and (200, "alarm-cleared", "hdv1") in alarms, alarms
+    assert [g.step for g in rec.graph] == [0, 100, 200] and rec.graph[1].arcs[("c", "d")] == "down"
+    rep = R.report(out)
+    assert [(p["start_step"], p["end_step"]) for p in rep.phases] == \
+        [(p["start_step"], p["end_step"]) for p in res.summary["phases"]]
