@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 
-from itsobs_mesh.bounds import _detectable, axis_groups, block_bounds, restrict_sensor
+from itsobs_mesh.bounds import _detectable, _posterior_kf, axis_groups, block_bounds, restrict_sensor
 from itsobs_mesh.decomposition import HdvBlock, hdv_blocks
 from itsobs_mesh.network import Network, link_arcs, scenario_weights, surviving_weights
 from itsobs_mesh.observer import ObserverParams
@@ -288,7 +288,8 @@ def certified_design(scenario: Scenario, method: str, weights: np.ndarray, gains
 
 
 def _local_kalman(F: np.ndarray, Q: np.ndarray, Cs: list[np.ndarray], Rs: list[np.ndarray]) -> np.ndarray | None:
-    """Observer-form gain K (Kᵀ... acting on Σ C_jᵀ(y_j − C_j x̂)) of the local steady-state Kalman filter."""
+    """The local steady-state Kalman filter of (F, stacked C, Q, R) in the observer's form: K with
+    K Σ_j C_jᵀ(y_j − C_j x̂) = L (y − C x̂), i.e. K = L (C Cᵀ)⁺ C; None if (F, C) is not detectable."""
     Cs2 = [(c, r) for c, r in zip(Cs, Rs) if c.shape[0]]
     if not Cs2 or not _detectable(F, [c for c, _ in Cs2]):
         return None
@@ -775,7 +776,6 @@ def _build_subs(scenario: Scenario, W: np.ndarray, omega_from_bounds: bool = Tru
         sensing = [(c, rr) for c, rr in CR if c.shape[0]]
         scale = np.ones(r)
         try:
-            from itsobs_mesh.bounds import _posterior_kf
             Pc = _posterior_kf(F, Q, [(0, c, rr) for c, rr in sensing])
             scale = np.sqrt(np.maximum(np.diag(Pc), 1e-300))
             scale = scale / scale.max()
