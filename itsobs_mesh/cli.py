@@ -501,6 +501,9 @@ def _add_run(sub) -> None:
                    help="endpoint every process connects to instead of the loopback mesh (e.g. a router), repeatable")
     p.add_argument("--external", default="", metavar="IDS",
                    help="comma-separated AV ids not spawned here; start them by hand with `itsobs-mesh agent`")
+    p.add_argument("--topology", choices=("router", "mesh"), default="router",
+                   help="router: the launcher routes, every process is its client (default); mesh: peer-to-peer")
+    p.add_argument("--record", metavar="FILE.rrd", help="record the run into a Rerun file (a recorder process)")
     p.add_argument("--join-timeout", type=float, default=60.0, help="seconds for every process to join")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_run)

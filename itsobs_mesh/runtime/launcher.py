@@ -75,12 +75,14 @@ class ExtraProcess:
     launcher's router, or in a mesh every earlier process); an item equal to ``"{connect...}"``
     expands to one ``--connect ENDPOINT`` pair per such endpoint.  If ``token`` = (role, id) is
     given, the run starts only once that liveliness token is present.  A non-zero exit of an extra
-    process ends the run as a crash; a zero exit is fine (a one-shot tool).
+    process ends the run as a crash; a zero exit is fine (a one-shot tool).  ``exit_timeout``: seconds
+    it may take to finish after ``ctl/stop`` (a recorder flushing its file) before the run fails.
     """
 
     name: str
     argv: tuple[str, ...]
     token: tuple[str, str] | None = None
+    exit_timeout: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -149,9 +151,9 @@ class _Children:
                 out.append(c)
         return out
 
-    def wait_all(self, timeout: float) -> bool:
+    def wait_all(self, timeout: float, items: Sequence[_Child] | None = None) -> bool:
         deadline = time.monotonic() + timeout
-        for c in self.items:
+        for c in self.items if items is None else items:
             left = deadline - time.monotonic()
             try:
                 c.proc.wait(max(left, 0.001))
@@ -308,6 +310,7 @@ def run_scenario(
         live = Liveliness(session, keys, lambda r, i, a: coord.on_alive(r, i, a) if coord is not None else None)
         av_argv: dict[str, list[str]] = {}
         av_child: dict[str, _Child] = {}
+        extra_child: list[tuple[_Child, ExtraProcess]] = []
         restarts: dict[str, int] = {}
 
         def av_proc(av: str) -> _Child:
@@ -352,7 +355,7 @@ def run_scenario(
                     else:
                         argv.append(item.format(python=_python(), run=run_id, scenario=str(path),
                                                 listen=ep[i], connect=",".join(targets)))
-                children.spawn(e.name, argv)
+                extra_child.append((children.spawn(e.name, argv), e))
             for a in external:
                 print(f"itsobs-mesh run: waiting for AV {a}: start it with\n  {_python()} -m itsobs_mesh.runtime.agent "
                       f"--scenario {path} --id {a} --run {run_id} --connect {ep[0]}", file=sys.stderr)
@@ -397,8 +400,14 @@ def run_scenario(
             for c in children.items:
                 c.expected_exit = True
             session.put(keys.ctl("stop"), codec.encode_control(codec.Control("stop")))
-            if not children.wait_all(10.0):
+            extras = {id(c) for c, _ in extra_child}
+            if not children.wait_all(10.0, [c for c in children.items if id(c) not in extras]):
                 raise RunError(f"run {run_id}: children did not exit after ctl/stop")
+            for c, e in extra_child:
+                if not children.wait_all(e.exit_timeout, [c]):
+                    raise RunError(f"run {run_id}: {e.name} did not finish within {e.exit_timeout:g} s of ctl/stop")
+                if c.poll() != 0:
+                    raise RunError(f"run {run_id}: {e.name} exited with {c.poll()}:\n{c.tail()}")
             if world.poll() != 0 or not result_file.exists():
                 raise RunError(f"run {run_id}: the world exited with {world.poll()}:\n{world.tail()}")
             if progress is True and sys.stderr.isatty():
@@ -557,28 +566,11 @@ def run_status(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- run command
 
 
-def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", help="scenario TOML file")
-    p.add_argument("--mode", choices=MODES, default="lockstep")
-    p.add_argument("--steps", type=int, default=None, help="steps to run (default: the scenario's)")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--run-id", default=None, help="run id prefixing every key (default: unique)")
-    p.add_argument("--design", metavar="FILE", help="observer design file (default: the default design)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config for every process (replaces loopback defaults)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint every process connects to instead of the loopback mesh (e.g. a router), repeatable")
-    p.add_argument("--external", default="", metavar="IDS",
-                   help="comma-separated AV ids not spawned here: started by hand with `agent --connect`")
-    p.add_argument("--topology", choices=TOPOLOGIES, default="router",
-                   help="router: the launcher routes, every process is its client (default); mesh: peer-to-peer")
-    p.add_argument("--join-timeout", type=float, default=60.0)
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
-
-
 def run_main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="itsobs-mesh run", description="Run a scenario as a distributed system over Zenoh.")
-    add_run_arguments(p)
-    return run_command(p.parse_args(argv))
+    """``python -m itsobs_mesh.runtime.launcher ARGS`` = ``itsobs-mesh run ARGS`` (one parser, in cli.py)."""
+    from itsobs_mesh.cli import main as cli_main
+
+    return cli_main(["run", *(sys.argv[1:] if argv is None else argv)])
 
 
 def _announce(info: dict) -> None:
@@ -600,13 +592,19 @@ def run_command(args: argparse.Namespace) -> int:
         stop_signal["sig"] = signum
         raise KeyboardInterrupt
 
+    extra = []
+    if getattr(args, "record", None):
+        from itsobs_mesh.runtime.recorder import launcher_extra
+
+        Path(args.record).parent.mkdir(parents=True, exist_ok=True)
+        extra.append(launcher_extra(args.record))
     old = signal.signal(signal.SIGTERM, on_term)
     try:
         res = run_scenario(args.scenario, mode=args.mode, steps=args.steps, seed=args.seed, run_id=args.run_id,
                            design=args.design, zenoh_config=args.zenoh_config, connect=args.connect,
                            external=[a for a in args.external.split(",") if a], progress=True,
                            join_timeout=args.join_timeout, topology=getattr(args, "topology", "router"),
-                           on_started=_announce)
+                           on_started=_announce, extra=extra)
     except KeyboardInterrupt:
         print("\nitsobs-mesh run: interrupted, every process stopped", file=sys.stderr)
         return 130
@@ -627,6 +625,9 @@ def run_command(args: argparse.Namespace) -> int:
         for av, row in s["per_av"].items():
             fin = "-" if row["mse_final"] is None else f"{row['mse_final']:.4g}"
             print(f"{av:>6} {row['mse_steady']:>12.4g} {fin:>12} {row['deadline_misses']!s:>7} {row['decode_errors']!s:>10}")
+    if extra:
+        print(f"recording: {args.record}  (itsobs-mesh view {args.record}; itsobs-mesh report {args.record})",
+              file=sys.stderr if args.json else sys.stdout)
     return 0
 
 

@@ -449,6 +449,7 @@ def launcher_extra(out: str | Path, *, settle_s: float = 0.5):
         ("{python}", "-m", "itsobs_mesh.runtime.recorder", "--scenario", "{scenario}", "--run", "{run}",
          "--out", str(out), "--settle", str(settle_s), "--listen", "{listen}", "{connect...}"),
         token=TOKEN,
+        exit_timeout=60.0,  # the last steps' settle wait, then closing (footer) the file
     )
 
 

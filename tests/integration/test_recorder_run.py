@@ -65,3 +65,30 @@ def test_recorder_process_records_the_run(tmp_path):
     assert rec.certificate and rec.certificate["spectral_radius"] == pytest.approx(res.summary["spectral_radius"])
     rep = R.report(out)
     assert [(p["start_step"], p["end_step"]) for p in rep.phases] == [(1, 49), (50, 119), (120, STEPS)]
+
+
+def test_run_command_with_record_writes_a_valid_file_report_agrees(tmp_path):
+    """The README's main job path: `itsobs-mesh run SCENARIO --record FILE` (a subprocess, as a user runs it)."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "sub" / "fig1.rrd"  # the parent folder is created
+    p = subprocess.run([sys.executable, "-m", "itsobs_mesh", "run", str(FIG1), "--steps", "150", "--json",
+                        "--record", str(out)], capture_output=True, text=True, timeout=180, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = json.loads(p.stdout)
+    assert summary["steps"] == 150
+    ok, msg = R.verify(out)
+    assert ok, msg
+    rec = R.read_recording(out)
+    assert rec.run_id == summary["run_id"]
+    for a in rec.av_ids:
+        assert len(rec.mse[a].values) == 150, a
+    rep = subprocess.run([sys.executable, "-m", "itsobs_mesh", "report", str(out), "--json"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    phases = json.loads(rep.stdout)["phases"]
+    run_phase = summary["phases"][0]["per_av"]
+    for a in rec.av_ids:
+        assert phases[0]["per_av"][a]["mse_mean"] == pytest.approx(run_phase[a]["mse_mean"], rel=1e-9), a
