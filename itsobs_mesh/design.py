@@ -99,6 +99,12 @@ def _blas_threads(k: int = 1):
             setter(ctypes.c_int(old))
 DESIGN_FORMAT = "itsobs-mesh-design/1"
 MIN_WEIGHT = 1e-3  # floor of every designed link weight: keeps each link usable after others fail
+# The design cost adds an independent perturbation PERTURBATION·P_c at every AV each step (P_c: the
+# centralized posterior covariance of the group, the natural error scale).  The common process noise and
+# the sensors cannot excite "disagreement" modes whose left eigenvector avoids every sensing AV, so without
+# it the optimum may leave such a mode marginal (measured: platoon-16, hdv3, ρ = 1 − 1e-9: an initial
+# disagreement, a restart or a fault transient would never decay).  With it every mode costs ∝ 1/(1 − |λ|²).
+PERTURBATION = 1e-4
 
 
 class DesignError(ScenarioError):
@@ -355,6 +361,7 @@ class _Sub:
     W0: np.ndarray  # (n, n) the fixed/initial weights (paper mode: the scenario's)
     omega: np.ndarray  # (n,) cost weight per AV: 1/(delay bound · n_alive)
     scale: np.ndarray  # (r,) state scaling used for the gain parameters
+    perturb: np.ndarray  # (r, r) the per-AV design perturbation PERTURBATION·P_c
     basis: tuple[np.ndarray, ...]  # per AV, r × q_i orthonormal basis of range(D_i) (nominal)
 
     @property
@@ -385,6 +392,7 @@ class _SubCase:
     support: np.ndarray  # (na, na) bool: weight support
     W: np.ndarray  # (na, na) fixed weights renormalised on the case
     omega: np.ndarray  # (na,)
+    perturb: np.ndarray  # (na·r, na·r) I ⊗ the sub's perturbation
 
 
 def _sub_case(sub: _Sub, case: _Case) -> _SubCase:
@@ -397,7 +405,7 @@ def _sub_case(sub: _Sub, case: _Case) -> _SubCase:
     W = np.where(case.hears, sub.W0, 0.0)[np.ix_(a, a)]
     s = W.sum(axis=1, keepdims=True)
     W = W / np.where(s > 0, s, 1.0)
-    return _SubCase(a, h, D, Rt, case.hears[np.ix_(a, a)], W, sub.omega[a])
+    return _SubCase(a, h, D, Rt, case.hears[np.ix_(a, a)], W, sub.omega[a], np.kron(np.eye(len(a)), sub.perturb))
 
 
 def _dlyap_pair(Phi: np.ndarray, S1: np.ndarray, S2: np.ndarray | None):
@@ -445,7 +453,7 @@ def _evaluate(F, Q, sc: _SubCase, K: np.ndarray, W: np.ndarray, gamma: float, gr
     T = np.einsum("iac,iclb->ialb", K, sc.Rt, optimize=True)
     S4 = S4 + np.einsum("ialc,lbc->ialb", T, K)
     Sigma = S4.reshape(na * r, na * r)
-    Sigma = 0.5 * (Sigma + Sigma.T)
+    Sigma = 0.5 * (Sigma + Sigma.T) + sc.perturb  # constant: the gradients below are unchanged
     Om = np.kron(np.diag(sc.omega), I)
     try:
         P, Y = _dlyap_pair(Phi, Sigma, Om)
@@ -775,9 +783,11 @@ def _build_subs(scenario: Scenario, W: np.ndarray, omega_from_bounds: bool = Tru
         # state scaling: centralized posterior standard deviations (conditioning of the gain parameters)
         sensing = [(c, rr) for c, rr in CR if c.shape[0]]
         scale = np.ones(r)
+        perturb = PERTURBATION * np.diag(np.diag(Q))
         try:
             Pc = _posterior_kf(F, Q, [(0, c, rr) for c, rr in sensing])
             scale = np.sqrt(np.maximum(np.diag(Pc), 1e-300))
+            perturb = PERTURBATION * 0.5 * (Pc + Pc.T)
             scale = scale / scale.max()
         except np.linalg.LinAlgError:
             pass
@@ -789,7 +799,7 @@ def _build_subs(scenario: Scenario, W: np.ndarray, omega_from_bounds: bool = Tru
             ev, V = np.linalg.eigh(Di)
             basis.append(V[:, ev > 1e-10 * max(1.0, ev.max() if ev.size else 1.0)])
         subs.append(_Sub(tuple(d["members"]), F, Q, tuple(c for c, _ in CR), tuple(rr for _, rr in CR),
-                         d["W0"], omega, scale, tuple(basis)))
+                         d["W0"], omega, scale, perturb, tuple(basis)))
     groups = [s.members for s in subs]
     return subs, groups, "; ".join(dict.fromkeys(problems))
 

@@ -159,11 +159,13 @@ def renormalise(W: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """Restrict rows of W (…, n, n) to the columns in boolean ``keep`` (…, n, n) and rescale rows to sum 1.
 
     This is what an AV does when some neighbours' messages are missing (DESIGN.md §1): the surviving
-    weights keep their ratios and W stays row-stochastic on the surviving graph.
+    weights keep their ratios and W stays row-stochastic on the surviving graph.  Rows that already sum
+    to 1 within rounding are left as they are, so renormalising twice changes nothing (a saved design
+    loads bit for bit).
     """
     Wk = np.where(keep, W, 0.0)
     s = Wk.sum(axis=-1, keepdims=True)
-    s = np.where(s > 0, s, 1.0)
+    s = np.where((s > 0) & (np.abs(s - 1.0) > 8 * np.finfo(float).eps), s, 1.0)
     return Wk / s
 
 

@@ -258,3 +258,12 @@ def test_design_report_fields():
     assert {"link-down b<->c", "kill b", "kill d"} <= faults
     with pytest.raises(D.DesignError, match="weights"):
         D.design_scenario(s, "bogus")
+
+
+def test_no_designed_mode_is_left_marginal(load):
+    """Disagreement modes no noise excites must still decay (PERTURBATION): on platoon-16 the MSE-optimal
+    gains without it leave hdv3 with ρ = 1 − 1e-9, i.e. a transient that never dies."""
+    s = load("platoon-16")
+    d = D.design_scenario(s, fault_tolerant=False)
+    assert d.certified
+    assert d.spectral_radius < 0.9999, d.rho

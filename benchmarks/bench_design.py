@@ -1,0 +1,134 @@
+"""Observer design benchmark: MSE / bound ratios (designed vs paper weights), design time and its scaling,
+and the certificates of every tolerated single failure of Fig. 1.
+
+    python benchmarks/bench_design.py            # everything (several minutes on 2 loaded cores)
+    python benchmarks/bench_design.py --quick    # fig1 + small random scenarios + n ≤ 30 timing
+    python benchmarks/bench_design.py --n100     # also time n = 100
+
+Targets (issue 3): with designed weights every AV's steady-state MSE ≤ 1.05 × its information-delay
+bound on fig1 and random strongly connected scenarios with n ≤ 20; design time for n = 50, 5 HDVs,
+NCA under 60 s, growing no faster than (per-HDV problem size)³; every tolerated failure of fig1 certified.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from itsobs_mesh import design as D  # noqa: E402
+from itsobs_mesh.bounds import scenario_bounds  # noqa: E402
+from itsobs_mesh.scenario import load_scenario  # noqa: E402
+from itsobs_mesh.synthetic import random_scenario  # noqa: E402
+
+FIG1 = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "paper-fig1.toml"
+
+
+def ratios(s, d):
+    with D._blas_threads(1):
+        ss, bd = D.steady_state(s, d), scenario_bounds(s)
+    return ss.mse / bd.delay, ss.mse / bd.central
+
+
+def fig1_section() -> bool:
+    s = load_scenario(FIG1)
+    print("== paper-fig1: MSE_i / information-delay bound_i (and / centralized bound) ==")
+    ok = True
+    designs = {}
+    print(f"  {'weights':9s} {'time s':>7s} {'rho':>9s}  " + "  ".join(f"{a:>13s}" for a in s.av_ids) + "   max")
+    for w in D.WEIGHT_MODES:
+        t = time.perf_counter()
+        d = D.design_scenario(s, w, effort="full")
+        dt = time.perf_counter() - t
+        designs[w] = d
+        rd, rc = ratios(s, d)
+        cells = "  ".join(f"{x:6.3f} ({y:5.1f})" for x, y in zip(rd, rc))
+        print(f"  {w:9s} {dt:7.2f} {d.spectral_radius:9.6f}  {cells}  {rd.max():6.3f}"
+              + ("" if d.stable else "  NOT STABLE: " + d.reason))
+        if w != "paper":
+            ok &= bool(d.stable and rd.max() <= 1.05)
+    print("== paper-fig1: single failures keeping the network strongly connected ==")
+    for w, d in designs.items():
+        for c in D.fault_cases(s, d):
+            tag = "tolerated" if c.tolerated else "not tolerated"
+            state = "certified" if c.certified else "NOT certified"
+            print(f"  {w:9s} {c.fault:18s} {tag:13s} rho={c.spectral_radius:.6f} {state:13s} "
+                  f"mse_max={c.mse_max:.4g} {c.reason}")
+            if c.tolerated:
+                ok &= bool(c.certified and c.spectral_radius < 1.0)
+    return ok
+
+
+def random_section(sizes, seeds, models) -> bool:
+    print("== random strongly connected scenarios: max_i MSE_i / delay bound_i (fault check off, effort full) ==")
+    print("   N HDVs, each sensed by S random AVs (S = 1 for even seeds, 3 for odd ones)")
+    print(f"  {'model':9s} {'n':>3s} {'seed':>4s} {'N':>2s} {'S':>2s}  " + "".join(f"{w:>20s}" for w in D.WEIGHT_MODES))
+    ok = True
+    for model in models:
+        for n in sizes:
+            for seed in seeds:
+                N, S = 2 + seed % 2, 1 + 2 * (seed % 2)
+                s = random_scenario(n, N, seed=seed, model=model, sensors_per_hdv=S)
+                cells = []
+                for w in D.WEIGHT_MODES:
+                    t = time.perf_counter()
+                    d = D.design_scenario(s, w, fault_tolerant=False, effort="full")
+                    dt = time.perf_counter() - t
+                    if not d.stable:
+                        cells.append(f"{'unstable':>12s} {dt:5.1f}s")
+                        if w != "paper":
+                            ok = False
+                        continue
+                    r = ratios(s, d)[0].max()
+                    cells.append(f"{r:12.3f} {dt:5.1f}s")
+                    if w == "per-hdv":
+                        ok &= bool(r <= 1.05)
+                print(f"  {model:9s} {n:3d} {seed:4d} {N:2d} {S:2d}  " + "".join(f"{c:>20s}" for c in cells), flush=True)
+    return ok
+
+
+def timing_section(sizes, modes) -> bool:
+    print("== design time, 5 HDVs, NCA (q = 1), position sensors, 1 per HDV (fault check off) ==")
+    print("   per-HDV/per-axis problem size 3n; 'time/(3n)^3' normalised to the first size must not grow")
+    ok = True
+    for w in modes:
+        base = None
+        for n in sizes:
+            s = random_scenario(n, 5, seed=1, model="nca")
+            t = time.perf_counter()
+            d = D.design_scenario(s, w, fault_tolerant=False)
+            dt = time.perf_counter() - t
+            r = ratios(s, d)[0]
+            norm = dt / (3 * n) ** 3
+            base = base or norm
+            print(f"  {w:9s} n={n:3d}  {dt:7.2f} s   time/(3n)^3 = {norm / base:5.2f}×   rho={d.spectral_radius:.5f} "
+                  f"{'certified' if d.certified else 'NOT certified'}  max MSE/delay = {r.max():.3f}", flush=True)
+            if n == 50 and w == "per-hdv":
+                ok &= bool(dt < 60.0)
+    return ok
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--n100", action="store_true")
+    a = ap.parse_args()
+    ok = fig1_section()
+    if a.quick:
+        ok &= random_section([6, 10], [1, 2], ["nca-paper", "nca"])
+        ok &= timing_section([10, 20, 30], ["per-hdv"])
+    else:
+        ok &= random_section([6, 10, 15, 20], [1, 2], ["nca-paper", "nca"])
+        sizes = [10, 20, 30, 50] + ([100] if a.n100 else [])
+        ok &= timing_section(sizes, ["per-hdv", "paper", "designed"])
+    print("ALL TARGETS MET" if ok else "SOME TARGETS MISSED (see above)")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
