@@ -517,18 +517,29 @@ def _cmd_run(args) -> int:
 
 def _add_agent(sub) -> None:
     p = sub.add_parser("agent", help="run one AV as its own Zenoh process (joins a run started elsewhere)")
-    p.add_argument("--scenario", required=True)
+    p.add_argument("--scenario", help="scenario TOML file")
     p.add_argument("--id", required=True, dest="av_id", help="this AV's id in the scenario")
-    p.add_argument("--run", "--run-id", dest="run", help="run id to join (the launcher prints it)")
+    p.add_argument("--run", "--run-id", dest="run", default=None,
+                   help="run id whose keys to join (default: the scenario's name)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="tcp/HOST:PORT of a process of the run or of a router, repeatable")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--zenoh-config", metavar="FILE")
-    p.add_argument("--design", help="the run's design file (default: compute the default design)")
+                   help="Zenoh endpoint to connect to, repeatable (e.g. tcp/HOST:PORT of the launcher or a router)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, repeatable (default: none)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config replacing the loopback defaults")
+    p.add_argument("--design", metavar="FILE",
+                   help="observer design file from `itsobs-mesh design -o` (default: compute the default design, "
+                        "which can take minutes for large scenarios; use the same design as the rest of the run)")
+    p.add_argument("--setup", metavar="FILE", help=argparse.SUPPRESS)  # launcher's private hand-over
+    p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)  # exit when this launcher's token goes
+    p.add_argument("--rejoin", action="store_true", help=argparse.SUPPRESS)  # launcher's restart of a running AV
     p.add_argument("--stall-timeout", type=float, default=10.0,
-                   help="lockstep: seconds to wait for a live but silent neighbour")
-    p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for the world's first reading")
-    p.set_defaults(func=_cmd_agent, setup=None, launcher=None)
+                   help="lockstep: seconds to wait for a live but silent neighbour before going on without it")
+    p.add_argument("--join-timeout", type=float, default=120.0,
+                   help="seconds to wait for the world's first reading before giving up")
+    p.add_argument("--world-timeout", type=float, default=None,
+                   help="seconds the world may stay unreachable mid-run (a cut link heals) before the agent leaves "
+                        "(default: runtime.agent.WORLD_TIMEOUT_S, 30)")
+    p.set_defaults(func=_cmd_agent)
 
 
 def _cmd_agent(args) -> int:

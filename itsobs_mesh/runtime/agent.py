@@ -22,8 +22,13 @@ What an agent does (DESIGN.md §1, §5):
 
 Anything that does not decode or validate (codec errors, wrong sender for its key, a step too old
 or too far ahead) is dropped, counted in ``decode_errors`` and logged once per message with the
-key — the agent keeps running.  The agent exits on ``ctl/stop``, SIGINT/SIGTERM, when the world's
-token goes away after the run started, or when the launcher's token (``--launcher``) goes away.
+key — the agent keeps running.  The agent exits on ``ctl/stop``, SIGINT/SIGTERM, when the launcher's
+token (``--launcher``) goes away, or when the world's token goes away after the run started and stays
+away ``--world-timeout`` s (3 s after the last step).  A host whose link is cut for less than that
+heals by itself: Zenoh reconnects, the ticks resume, and an AV that missed more than ``REJOIN_GAP``
+ticks while the world was unreachable restarts from its neighbours' estimates (as a restarted AV
+does) instead of its stale one.  (A paused AV, which still sees the world, resumes with its own
+estimate, as in ``simulate``.)
 
 Faults (issue 6) plug in at the receiving side: :meth:`Agent.set_faults` replaces the
 ``FaultState`` that decides, with ``FaultState.delivered``, which heard messages are used — the
@@ -60,7 +65,9 @@ if TYPE_CHECKING:  # imported lazily: an agent started by the launcher never loa
 
 log = logging.getLogger("itsobs_mesh.agent")
 
-OWNER_GRACE_S = 3.0  # the world's or launcher's token must stay away this long before the agent leaves
+OWNER_GRACE_S = 3.0  # the launcher's token (or the world's, after the last step) must stay away this long
+WORLD_TIMEOUT_S = 30.0  # mid-run, the world's token may stay away this long (a cut host link) before the agent leaves
+REJOIN_GAP = 20  # cut off from the world for more ticks than this, the AV restarts from its neighbours' estimates
 LOCKSTEP_AHEAD = 2  # a neighbour may be at most this many steps ahead of our last completed step
 REALTIME_AHEAD = 50  # in realtime a slow agent may lag the others by this many steps
 STALE_KEEP = REALTIME_AHEAD  # realtime: messages this many steps old are "late" (counted), older are errors
@@ -128,6 +135,7 @@ class Counters:
     wait_sensor_s: float = 0.0  # wall time spent waiting for the world's tick
     wait_nbrs_s: float = 0.0  # wall time spent waiting for neighbours' messages
     work_s: float = 0.0  # wall time spent publishing and computing in the step loop
+    rejoins: int = 0  # times the AV was cut off for > REJOIN_GAP ticks and restarted from its neighbours
 
 
 @dataclass
@@ -141,7 +149,7 @@ class _Inbox:
 
 class Agent:
     def __init__(self, setup: AgentSetup, me: str, keys: Keys, stall_timeout: float = 10.0,
-                 launcher: str | None = None, rejoin: bool = False):
+                 launcher: str | None = None, rejoin: bool = False, world_timeout: float = WORLD_TIMEOUT_S):
         self.setup = setup
         self.me = check_id(me)
         if me not in setup.av_ids:
@@ -157,6 +165,8 @@ class Agent:
         self.dim = params.dim
         self.stall_timeout = stall_timeout
         self.launcher = launcher
+        self.world_timeout = world_timeout
+        self.lost_world = False  # the world's token went away mid-run (until the next tick arrives)
         self.deadline_ms_nominal = setup.dt * 1000.0
         self.fault_seed = setup.seed
         self.faults: FaultState | rfaults.FaultTimeline | None = None  # None = nominal: every heard message is used
@@ -302,16 +312,22 @@ class Agent:
         if alive and role == "av":
             self._appeared[ident] = time.monotonic()
         if not alive and ((role == "world" and self.started) or (role == "launcher" and ident == self.launcher)):
-            # a link can drop and come back (lease on a starved machine): leave only if it stays gone
-            t = threading.Timer(OWNER_GRACE_S, self._owner_check, args=(role, ident))
+            # a link can drop and come back (lease on a starved machine, a cut host link): leave only if
+            # it stays gone; mid-run the world gets the longer --world-timeout
+            wait = self.world_timeout if role == "world" and not self.done else OWNER_GRACE_S
+            if role == "world" and not self.done:
+                self.lost_world = True
+                log.warning("agent %s: lost the world at step %d; waiting up to %g s for it to come back",
+                            self.me, self.k, wait)
+            t = threading.Timer(wait, self._owner_check, args=(role, ident, wait))
             t.daemon = True
             t.start()
         with self.inbox.cond:
             self.inbox.cond.notify_all()
 
-    def _owner_check(self, role: str, ident: str) -> None:
+    def _owner_check(self, role: str, ident: str, waited: float) -> None:
         if self.live is not None and not self.live.is_alive(role, ident) and not self.stop.is_set():
-            self.exit_reason = f"the {role}'s liveliness token went away (for {OWNER_GRACE_S:g} s)"
+            self.exit_reason = f"the {role}'s liveliness token went away (for {waited:g} s)"
             self.stop.set()
             with self.inbox.cond:
                 self.inbox.cond.notify_all()
@@ -397,13 +413,19 @@ class Agent:
                     self.fresh = True
                     log.warning("agent %s: joined the running run at step %d", self.me, nxt)
                     continue
+                rejoin = self.lost_world and skipped > REJOIN_GAP and bool(self.in_nbrs)
                 with self._lock:
                     self.counters.deadline_misses += skipped * len(self.in_nbrs)
-                log.warning("agent %s: behind the world's clock, skipped %d step(s) to %d", self.me, skipped, nxt)
+                    self.counters.rejoins += rejoin
+                if rejoin:  # cut off: our estimate is that many steps old, our neighbours' are current
+                    self.fresh = True
+                log.warning("agent %s: behind the world's clock, skipped %d step(s) to %d%s", self.me, skipped, nxt,
+                            " (restarting from the neighbours' estimates)" if self.fresh else "")
                 continue
             t_recv = time.monotonic()
             self._t_tick = t_recv
             self.started = True
+            self.lost_world = False
             self.steps_total = reading.steps
             realtime = reading.deadline_ms > 0
             self.mode = "realtime" if realtime else "lockstep"
@@ -496,34 +518,6 @@ class Agent:
 # --------------------------------------------------------------------------- entry point
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="itsobs-mesh agent", description="Run one AV of a scenario as its own Zenoh process.")
-    add_agent_arguments(p)
-    return p
-
-
-def add_agent_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", help="scenario TOML file")
-    p.add_argument("--id", required=True, dest="av_id", help="this AV's id in the scenario")
-    p.add_argument("--run", "--run-id", dest="run", default=None,
-                   help="run id whose keys to join (default: the scenario's name)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to, repeatable (e.g. tcp/HOST:PORT of the launcher or a router)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on, repeatable (default: none)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config replacing the loopback defaults")
-    p.add_argument("--design", metavar="FILE",
-                   help="observer design file from `itsobs-mesh design -o` (default: compute the default design, "
-                        "which can take minutes for large scenarios; use the same design as the rest of the run)")
-    p.add_argument("--setup", metavar="FILE", help=argparse.SUPPRESS)  # launcher's private hand-over
-    p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)  # exit when this launcher's token goes
-    p.add_argument("--rejoin", action="store_true", help=argparse.SUPPRESS)  # launcher's restart of a running AV
-    p.add_argument("--stall-timeout", type=float, default=10.0,
-                   help="lockstep: seconds to wait for a live but silent neighbour before going on without it")
-    p.add_argument("--join-timeout", type=float, default=120.0,
-                   help="seconds to wait for the world's first reading before giving up")
-
-
 def setup_logging() -> None:
     logging.basicConfig(level=os.environ.get("ITSOBS_LOG", "WARNING").upper(),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
@@ -555,8 +549,10 @@ def install_signal_handlers(stop: threading.Event, on_stop=None) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return run_agent(args)
+    """``python -m itsobs_mesh.runtime.agent ARGS`` = ``itsobs-mesh agent ARGS`` (one parser, in cli.py)."""
+    from itsobs_mesh.cli import main as cli_main
+
+    return cli_main(["agent", *(sys.argv[1:] if argv is None else argv)])
 
 
 def run_agent(args: argparse.Namespace) -> int:
@@ -576,7 +572,8 @@ def run_agent(args: argparse.Namespace) -> int:
         else:
             raise ValueError("--scenario FILE is required")
         keys = Keys(args.run or setup.name)
-        agent = Agent(setup, args.av_id, keys, args.stall_timeout, args.launcher, getattr(args, "rejoin", False))
+        agent = Agent(setup, args.av_id, keys, args.stall_timeout, args.launcher, getattr(args, "rejoin", False),
+                      world_timeout=WORLD_TIMEOUT_S if args.world_timeout is None else args.world_timeout)
         conf = make_config(args.listen, args.connect, args.zenoh_config)
     except (ValueError, OSError) as exc:
         print(f"itsobs-mesh {prog}: error: {exc}", file=sys.stderr)

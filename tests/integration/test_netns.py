@@ -10,7 +10,8 @@ between them crosses the router.  Processes on the hosts join as Zenoh clients w
 * Real agents of ``paper-fig1.toml`` (world in R, AVs a, b on H1, c, d on H2) in the secured layout
   (TLS, one credential per process, ACL on the router): a lockstep run gives the very estimates
   of the single-process ``simulate``; cutting H2 in a realtime run is seen as AVs c and d failing
-  (their tokens vanish, the world goes on with a and b).
+  (their tokens vanish, the world goes on with a and b), and restoring it heals the run (c and d
+  reconnect, restart from their neighbours' estimates and track again).
 
 Needs root and iproute2.  Skips when namespaces are unavailable, unless ``ITSOBS_REQUIRE_NETNS=1``
 (CI), where that is a failure.
@@ -266,9 +267,13 @@ def test_paper_fig1_across_hosts_equals_single_host(three_hosts, tmp_path):
     assert diff <= 1e-9
 
 
-def test_cutting_a_host_is_seen_as_its_avs_failing(three_hosts, tmp_path):
+def test_cutting_a_host_is_seen_as_its_avs_failing_and_heals(three_hosts, tmp_path):
+    """Realtime fig1 across hosts: H2 (AVs c, d) is cut for a few seconds.  a and b see c and d's
+    tokens vanish within the lease and go on; c and d lose the world but wait for it
+    (--world-timeout); when the link is restored Zenoh reconnects them, they skip to the current
+    tick, restart from their neighbours' estimates and track again as well as a and b."""
     hosts = three_hosts
-    steps = 200                                        # realtime, dt = 0.05 s: 10 s of run
+    steps = 400                                        # realtime, dt = 0.05 s: 20 s of run
     run_id = f"cut{secrets.token_hex(3)}"
     run = Fig1AcrossHosts(hosts, tmp_path, run_id, ["--steps", str(steps), "--mode", "realtime"], secured=True)
     watch = None
@@ -282,16 +287,22 @@ def test_cutting_a_host_is_seen_as_its_avs_failing(three_hosts, tmp_path):
         gone = {av: watch.wait_for(_alive(av, "delete", t_cut), DETECT_TIMEOUT_S)["t"] - t_cut for av in "cd"}
         # a and b go on: their messages keep flowing after c and d are gone
         watch.wait_for(_msg_from("a", max(gone.values()) + t_cut + 0.5), 5)
-        # c and d lost the world with the link: they stop by themselves
+        time.sleep(2.0)                                  # > REJOIN_GAP ticks without the world
         for av in "cd":
-            assert run.agents[av].wait(15) == 0
-            assert "world's liveliness token went away" in run.agents[av].output()
+            assert run.agents[av].proc.poll() is None, f"{av} left during a short cut"
+        t_up = time.monotonic()
         _ip("-n", hosts.host_ns[1], "link", "set", hosts.host_links[1], "up")
+        back = {av: watch.wait_for(_alive(av, "put", t_up), HEAL_TIMEOUT_S)["t"] - t_up for av in "cd"}
+        for av in "cd":
+            watch.wait_for(_msg_from(av, t_up + back[av]), 5)
         assert run.world.wait(60) == 0, run.world.output()
-        for av in "ab":
+        for av in "abcd":
             assert run.agents[av].wait(30) == 0, run.agents[av].output()
+        for av in "cd":
+            out = run.agents[av].output()
+            assert "lost the world" in out and "restarting from the neighbours' estimates" in out, out
         print(f"\nnetns fig1 realtime: host H2 cut, AVs c, d seen failing after "
-              f"{gone['c']:.3f} s, {gone['d']:.3f} s")
+              f"{gone['c']:.3f} s, {gone['d']:.3f} s; back {back['c']:.3f} s, {back['d']:.3f} s after link up")
     except AssertionError as exc:
         run.close()
         raise AssertionError(f"{exc}\n{run.outputs()}") from None
@@ -304,3 +315,8 @@ def test_cutting_a_host_is_seen_as_its_avs_failing(three_hosts, tmp_path):
     with_est = {av: v["steps_with_estimate"] for av, v in result["per_av"].items()}
     assert with_est["a"] == with_est["b"] == steps
     assert 0 < with_est["c"] < steps and 0 < with_est["d"] < steps
+    # healed: over the last 100 steps c and d track as well as a and b (same order of MSE)
+    mse = np.load(run.result.with_suffix(".npz"))["mse"]
+    tail = np.nanmean(mse[-100:], axis=0)
+    assert np.all(np.isfinite(tail)), tail
+    assert max(tail[2], tail[3]) < 5.0 * max(tail[0], tail[1]), tail
