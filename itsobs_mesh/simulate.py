@@ -15,6 +15,7 @@ import numpy as np
 from itsobs_mesh.alarms import Alarm, AlarmTracker
 from itsobs_mesh.design import Design, default_design
 from itsobs_mesh.faults import FaultState
+from itsobs_mesh.gate import NeighbourGate
 from itsobs_mesh.metrics import hdv_errors, is_diverged, mse, phases, steady_state
 from itsobs_mesh.network import Network
 from itsobs_mesh.observer import Measurement, observer_step
@@ -34,6 +35,7 @@ class SimulationResult:
     truth: np.ndarray = field(repr=False)  # (steps+1, Nm)
     events: tuple[tuple[int, str], ...] = ()
     alarms: tuple[Alarm, ...] = ()
+    gate_flags: dict = field(default_factory=dict)  # {av: {neighbour: steps its estimate was clipped}} (gate.py)
 
     def diverged(self) -> list[str]:
         return [av for a, av in enumerate(self.scenario.av_ids) if is_diverged(self.mse[1:, a])]
@@ -65,6 +67,7 @@ class SimulationResult:
             "phases": self.phases(),
             "events": [{"step": k, "event": e} for k, e in self.events],
             "alarms": [a.to_json() for a in self.alarms],
+            "gate_flags": self.gate_flags,
         }
 
 
@@ -74,7 +77,16 @@ def simulate(
     steps: int | None = None,
     seed: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    *,
+    gate: bool = True,
+    tamper: Callable[[int, int, np.ndarray], np.ndarray] | None = None,
 ) -> SimulationResult:
+    """Run the scenario in-process: the world, every AV's observer step, the scheduled faults.
+
+    ``gate``: each AV's neighbour gate (gate.py; on, as in the runtime).  ``tamper(k, j, x̂)``: for
+    experiments with a compromised vehicle, what AV j's neighbours receive at step k instead of its
+    estimate x̂ of step k−1 (its own estimate is not changed).
+    """
     steps = scenario.steps if steps is None else steps
     seed = scenario.seed if seed is None else seed
     design = design or default_design(scenario)
@@ -88,6 +100,7 @@ def simulate(
     deadline_ms = scenario.dt * 1000.0
 
     est: dict[int, np.ndarray] = {i: np.zeros(dim) for i in range(n)}
+    gates = [NeighbourGate(N, params.m) for _ in range(n)]
     state = FaultState()
     schedule: dict[int, list] = {}
     for f in scenario.faults:
@@ -113,6 +126,7 @@ def simulate(
                 est.pop(idx[f.av], None)
             elif f.kind == "restart":
                 est.pop(idx[f.av], None)  # a restarted AV starts from its neighbours' estimates
+                gates[idx[f.av]] = NeighbourGate(N, params.m)  # (a new process: it learns its gate again)
         if any(f.kind not in ("loss", "delay") for f in schedule.get(k, [])):
             raised, cleared = tracker.update(k, state.network(base))
             events.extend((k, f"alarm: {a.describe()}") for a in raised)
@@ -132,11 +146,13 @@ def simulate(
             for j in in_nbrs[i]:
                 if j not in est or not state.delivered((av_ids[j], me), k, seed, deadline_ms):
                     continue
-                inbox[j] = est[j]
+                inbox[j] = est[j] if tamper is None else tamper(k, j, est[j])
                 if av_ids[j] in readings:
                     meas[j] = readings[av_ids[j]]
             if not inbox:
                 continue  # a restarted AV that heard nobody yet waits
+            if gate and i in est:
+                inbox, _ = gates[i].filter(params.A, i, inbox, meas)
             if i not in est and me in readings:
                 meas[i] = readings[me]
             new[i] = observer_step(params, i, inbox, meas).posterior
@@ -148,5 +164,6 @@ def simulate(
             err_out[k, i] = hdv_errors(e, truth, N)
         if progress is not None:
             progress(k, steps)
+    flags = {av_ids[i]: {av_ids[j]: c for j, c in g.flagged.items()} for i, g in enumerate(gates) if g.flagged}
     return SimulationResult(scenario, design, steps, seed, mse_out, err_out, est_out, truth_out, tuple(events),
-                            tuple(tracker.alarms))
+                            tuple(tracker.alarms), flags)

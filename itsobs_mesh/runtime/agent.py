@@ -53,6 +53,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from itsobs_mesh.gate import NeighbourGate
 from itsobs_mesh.observer import Measurement, ObserverParams, observer_step
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime import faults as rfaults
@@ -177,6 +178,8 @@ class Agent:
         self._t_tick = 0.0  # monotonic time the current step's tick arrived
         self.absent_last: tuple[str, ...] = ()
         self.counters = Counters()
+        self.gate = NeighbourGate(params.N, params.m)  # validation in depth: wild neighbour estimates (gate.py)
+        self.gate_flags: dict[str, int] = {}
         self.inbox = _Inbox()
         self.stop = threading.Event()
         self.k = 0  # last completed step
@@ -348,6 +351,7 @@ class Agent:
     def status(self) -> dict:
         with self._lock:
             c = dict(self.counters.__dict__)
+            flags = dict(self.gate_flags)
         return {
             "av": self.me, "run": self.keys.run, "pid": os.getpid(), "step": self.k,
             "steps": self.steps_total, "mode": self.mode, "ready": self.ready(), "done": self.done,
@@ -355,7 +359,8 @@ class Agent:
             "missed_last": list(self.missed_last), "absent_last": list(self.absent_last), "fresh": self.fresh,
             "world_seen": bool(self.live and self.live.is_alive("world", "world")),
             "present_nbrs": sorted(self.live.present("av") & (set(self.in_nbrs) | set(self.out_nbrs))) if self.live else [],
-            "fault_seq": self.timeline.seq, "certificate": self.params.certificate, **c,
+            "fault_seq": self.timeline.seq, "certificate": self.params.certificate,
+            "gate_flags": flags, **c,
         }
 
     # ----------------------------------------------------------------- the step loop
@@ -481,6 +486,16 @@ class Agent:
                     meas[jj] = m.measurement
                 heard.append(j)
             if estimates:  # a fresh AV that heard nobody keeps waiting (as in simulate)
+                if not fresh:
+                    estimates, flagged = self.gate.filter(self.params.A, self.i, estimates, meas)
+                    for jj in flagged:
+                        j = self.ids[jj]
+                        with self._lock:
+                            self.gate_flags[j] = self.gate_flags.get(j, 0) + 1
+                        if self.gate_flags[j] in (1, 10, 100, 1000):
+                            log.warning("agent %s: step %d: neighbour %s's estimate is far outside this AV's innovation "
+                                        "statistics (%d time(s)); its wild blocks are not used", self.me, step, j,
+                                        self.gate_flags[j])
                 self.est = observer_step(self.params, self.i, estimates, meas).posterior
                 self.fresh = False
             if fresh:  # its first message, now with an estimate (the others skip it at its restart step)

@@ -484,6 +484,8 @@ def _assemble(result_file: Path, statuses: dict, scn: Scenario, params, spawned,
         "n_avs": params.n,
         "external": list(external),
         "spectral_radius": params.certificate,
+        # as simulate's: {av: {neighbour: steps its estimate was (partly) not used}} (gate.py)
+        "gate_flags": {av: st["gate_flags"] for av, st in sorted(statuses.items()) if st.get("gate_flags")},
     })
     return RunResult(summary, data["mse"], data["estimates"], data["truth"], statuses)
 
