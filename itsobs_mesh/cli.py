@@ -539,6 +539,9 @@ def _add_agent(sub) -> None:
     p.add_argument("--world-timeout", type=float, default=None,
                    help="seconds the world may stay unreachable mid-run (a cut link heals) before the agent leaves "
                         "(default: runtime.agent.WORLD_TIMEOUT_S, 30)")
+    p.add_argument("--tamper", nargs=2, metavar=("FROM_STEP", "OFFSET"), default=None,
+                   help="experiments: play a compromised vehicle, publishing estimate + OFFSET from FROM_STEP on "
+                        "(as simulate's tamper; its neighbours' gates should contain it)")
     p.set_defaults(func=_cmd_agent)
 
 

@@ -150,7 +150,8 @@ class _Inbox:
 
 class Agent:
     def __init__(self, setup: AgentSetup, me: str, keys: Keys, stall_timeout: float = 10.0,
-                 launcher: str | None = None, rejoin: bool = False, world_timeout: float = WORLD_TIMEOUT_S):
+                 launcher: str | None = None, rejoin: bool = False, world_timeout: float = WORLD_TIMEOUT_S,
+                 tamper: tuple[int, float] | None = None):
         self.setup = setup
         self.me = check_id(me)
         if me not in setup.av_ids:
@@ -167,6 +168,7 @@ class Agent:
         self.stall_timeout = stall_timeout
         self.launcher = launcher
         self.world_timeout = world_timeout
+        self.tamper = tamper  # (from step, offset): experiments with a compromised vehicle (simulate's tamper)
         self.lost_world = False  # the world's token went away mid-run (until the next tick arrives)
         self.deadline_ms_nominal = setup.dt * 1000.0
         self.fault_seed = setup.seed
@@ -220,6 +222,12 @@ class Agent:
         return [j for j in self.in_nbrs if j not in got and self.live.is_alive("av", j)
                 and (not isinstance(faults, rfaults.FaultTimeline) or faults.waits_for(j, step))
                 and self._appeared.get(j, 0.0) <= self._t_tick]
+
+    def _sent(self, step: int) -> np.ndarray:
+        """The estimate this AV publishes at ``step``: its own, unless it plays a compromised vehicle."""
+        if self.tamper is not None and step >= self.tamper[0]:
+            return self.est + self.tamper[1]
+        return self.est
 
     # ----------------------------------------------------------------- callbacks (Zenoh threads)
     def _bad(self, key: str, reason: str) -> None:
@@ -436,7 +444,7 @@ class Agent:
             self.mode = "realtime" if realtime else "lockstep"
             fresh = self.fresh
             if not fresh:  # a fresh AV has no estimate yet: it publishes once it has one (below)
-                msg = codec.AvMessage(step, self.me, self.est, reading.measurement, time.time())
+                msg = codec.AvMessage(step, self.me, self._sent(step), reading.measurement, time.time())
                 pub.put(codec.encode_av_message(msg))
                 with self._lock:
                     self.counters.published += 1
@@ -499,7 +507,7 @@ class Agent:
                 self.est = observer_step(self.params, self.i, estimates, meas).posterior
                 self.fresh = False
             if fresh:  # its first message, now with an estimate (the others skip it at its restart step)
-                msg = codec.AvMessage(step, self.me, self.est, reading.measurement, time.time())
+                msg = codec.AvMessage(step, self.me, self._sent(step), reading.measurement, time.time())
                 pub.put(codec.encode_av_message(msg))
                 with self._lock:
                     self.counters.published += 1
@@ -588,7 +596,8 @@ def run_agent(args: argparse.Namespace) -> int:
             raise ValueError("--scenario FILE is required")
         keys = Keys(args.run or setup.name)
         agent = Agent(setup, args.av_id, keys, args.stall_timeout, args.launcher, getattr(args, "rejoin", False),
-                      world_timeout=WORLD_TIMEOUT_S if args.world_timeout is None else args.world_timeout)
+                      world_timeout=WORLD_TIMEOUT_S if args.world_timeout is None else args.world_timeout,
+                      tamper=None if args.tamper is None else (int(args.tamper[0]), float(args.tamper[1])))
         conf = make_config(args.listen, args.connect, args.zenoh_config)
     except (ValueError, OSError) as exc:
         print(f"itsobs-mesh {prog}: error: {exc}", file=sys.stderr)

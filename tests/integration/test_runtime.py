@@ -243,3 +243,41 @@ def test_an_agent_started_by_hand_joins_the_run(reference, tmp_path):
                 p.wait(5)
     _assert_same_estimates(res, sim)
     assert res.summary["external"] == ["c"] and res.summary["per_av"]["c"]["decode_errors"] == 0
+
+
+def test_a_compromised_vehicle_is_gated_exactly_as_in_simulate(reference, tmp_path):
+    """AV b runs as a compromised vehicle (``agent --tamper 40 500``: estimate + 500 m from step 40).
+    Its neighbours' gates flag it and the honest AVs' estimates equal simulate's with the same
+    tamper — the gate is one implementation (gate.py) on both sides."""
+    from itsobs_mesh.design import save_design
+
+    design, _ = reference
+    scn = load_scenario(FIG1)
+    dfile = tmp_path / "fig1-design.npz"
+    save_design(design, dfile, scn)
+    b = scn.av_ids.index("b")
+    sim = simulate(scn, design=design, steps=STEPS, tamper=lambda k, j, x: x + 500.0 if (j == b and k >= 40) else x)
+    assert sim.gate_flags["c"]["b"] > 0
+    hand: list[subprocess.Popen] = []
+
+    def start_b(info):
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        hand.append(subprocess.Popen([sys.executable, "-m", "itsobs_mesh", "agent", "--scenario", str(FIG1), "--id", "b",
+                                      "--run", info["run_id"], "--connect", info["endpoints"][0], "--design", str(dfile),
+                                      "--tamper", "40", "500"],
+                                     env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+
+    try:
+        res = run_scenario(FIG1, steps=STEPS, design=dfile, external=["b"], on_started=start_b,
+                           join_timeout=60, run_timeout=120)
+        assert hand[0].wait(15) == 0
+    finally:
+        for p in hand:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+    honest = [i for i in range(len(scn.av_ids)) if i != b]
+    diff = np.abs(res.estimates[:, honest] - sim.estimates[:, honest])
+    assert diff.max() <= 1e-9, diff.max()
+    assert res.summary["gate_flags"]["c"]["b"] == sim.gate_flags["c"]["b"]
+    assert res.summary["gate_flags"]["a"]["b"] == sim.gate_flags["a"]["b"]
