@@ -37,8 +37,17 @@ Lyapunov proof: X = ΦᵀXΦ + I, X ≻ 0 by Cholesky, small residual, ρ ≤ �
 
 Fault tolerance (``fault_cases``): every single link and AV failure whose surviving network is strongly
 connected, with the surviving AVs renormalising their weights and keeping their gains (what the
-runtime does).  If a tolerated case (every HDV still sensed by a surviving AV) has ρ ≥ 1, the design is
-redone minimising the cost summed over the nominal network and all tolerated cases.
+runtime does).  MSE-optimal nominal gains are fragile — measured on platoon-16, 18 of its 38 tolerated
+failures have ρ ≥ 1 with them (worst 1.26), none with local Kalman gains.  So when a tolerated case
+(every HDV still sensed by a surviving AV) has ρ ≥ 1:
+
+* effort "fast" (the on-the-fly default of ``simulate`` and ``run``): per sub-problem, walk from the
+  optimum towards the local Kalman gains and stop at the first point stable on every tolerated case
+  (a grid, then bisection; eigenvalue checks only) — certified, in about the time of the nominal design.
+  Where the local Kalman gains are not stable on every case either, the least unstable point of that
+  line is kept and the design says which failures stay uncovered (``fault_tolerant`` False).
+* effort "full" (``itsobs-mesh design``): from there, minimise J_nominal + λ/|cases| Σ log J_case over
+  the failures not yet stable (an active set; a feasible start needs no homotopy).
 """
 
 from __future__ import annotations
@@ -817,6 +826,53 @@ def _local_gains_sub(sub: _Sub, hears: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return K, root
 
 
+BLEND_GRID = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.05, 0.0)  # fractions of the way from local gains to the optimum
+
+
+def _blend_towards_local(results: list, tcases: list, adj: np.ndarray) -> list[tuple["_Problem", np.ndarray, bool]]:
+    """Per problem (prob, x, certified): its solution if stable on every case, else the point
+    x_local + t (x − x_local) with the largest t (BLEND_GRID, then bisection) stable on every case;
+    when the local start itself is not stable on every case, the least unstable point of the grid and
+    ``certified`` False."""
+    out = []
+    for prob, x in results:
+        p_all = _Problem(prob.subs, tcases, adj, prob.free)
+        if p_all.rho(x) < 1.0:
+            out.append((prob, x, True))
+            continue
+        xr = _local_start(prob, adj)
+        if p_all.rho(xr) >= 1.0:  # no certified point on this line: the least unstable one
+            t = min((1.0, *BLEND_GRID), key=lambda t: p_all.rho(xr + t * (x - xr)))
+            out.append((prob, xr + t * (x - xr), False))
+            continue
+
+        def stable(t: float) -> bool:
+            return t == 0.0 or p_all.rho(xr + t * (x - xr)) < 1.0
+
+        lo, hi = 0.0, 1.0  # stable at lo, not at hi
+        for t in BLEND_GRID:
+            if stable(t):
+                lo = t
+                break
+            hi = t
+        for _ in range(5):  # refine to 1/32 of the grid step
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if stable(mid) else (lo, mid)
+        out.append((prob, xr + lo * (x - xr), True))
+    return out
+
+
+def _local_start(prob: "_Problem", adj: np.ndarray) -> np.ndarray:
+    """The parameters of local Kalman gains (and, for free weights, the sub's initial weights W0)."""
+    x = prob.pack_gains([_local_gains_sub(s, adj)[0] for s in prob.subs])
+    if not prob.free:
+        return x
+    eps, k = prob.floor()
+    W0 = prob.subs[0].W0
+    S = np.clip((W0 - eps[:, None]) / (1.0 - k * eps)[:, None], 1e-12, None)
+    return np.concatenate([x, np.log(S[prob.supp[:, 0], prob.supp[:, 1]])])
+
+
 def _tree_weights(adj: np.ndarray, roots: np.ndarray, self_w: float = 0.05, other_w: float = 1e-3) -> np.ndarray | None:
     """Logit matrix: roots weigh themselves; every other AV weighs an in-neighbour one hop closer to a root."""
     n = adj.shape[0]
@@ -1005,7 +1061,7 @@ def _design_scenario(scenario, weights, W, fault_tolerant, effort, objective, fa
     notes += run_notes
     Wd, gains = assemble(results)
     tolerant = False
-    redesigned = False
+    redesigned = ""  # how the nominal design was changed for the tolerated failures
     if fault_tolerant is not False and ok and not diagnosis:
         tcases = [_Case(name, fnet.adjacency().astype(bool), np.array([a in fnet.alive for a in fnet.av_ids]))
                   for name, fnet in tolerated_failures(scenario)]
@@ -1020,45 +1076,73 @@ def _design_scenario(scenario, weights, W, fault_tolerant, effort, objective, fa
 
         rhos = case_rhos(results) if tcases else np.zeros(0)
         need = bool(tcases) and (fault_tolerant is True or bool(np.any(rhos >= 1.0)))
+        tolerant = bool(tcases) and not need
+        cur = results
+        if need:
+            # The MSE-optimal nominal gains are fragile (measured: platoon-16, 18 of 38 tolerated failures
+            # unstable with them, none with local Kalman gains).  When the local Kalman start is stable on
+            # every tolerated failure, walk from the optimum towards it and stop at the first point of
+            # BLEND_GRID stable on all of them: certified fault tolerant for the price of eigenvalue checks
+            # (effort "fast", the on-the-fly default).  Effort "full" then descends from there on the barrier
+            # problem below — a start feasible for every case needs no discount homotopy.
+            blended = _blend_towards_local(results, tcases, adj)
+            feasible = [ok for _, _, ok in blended]  # cur is stable on every tolerated failure (per problem)
+            cur = [(prob, x) for prob, x, _ in blended]
+            if any(bx is not x for (_, bx), (_, x) in zip(cur, results)):
+                redesigned = "+fault-blend"
+            if all(feasible):
+                tolerant = True
+                need = effort != "fast"
+            elif effort == "fast":
+                need = False
+                bad = sorted({scenario.hdv_ids[h] for (prob, _), ok in zip(cur, feasible) if not ok
+                              for s_ in prob.subs for h, _ in s_.members})
+                worst = case_rhos(cur)
+                notes.append(f"not fault tolerant: {int(np.sum(worst >= 1.0))} tolerated single failure(s) leave "
+                             f"ρ ≥ 1 (worst {worst.max():.5f}; HDV {', '.join(bad)}); `itsobs-mesh design --effort full` "
+                             "redesigns for them")
         if need:
             # active set: design for the nominal network plus the failures that are not stable (with a small
             # total weight: their costs act as barriers keeping them stable, the nominal MSE stays the goal);
             # add failures that become unstable and repeat
             active = list(range(len(tcases))) if fault_tolerant is True else [k for k in range(len(tcases)) if rhos[k] >= 1.0]
-            cur = results
             for _round in range(6):
                 w = fault_weight / len(active)
                 cases = nominal + [replace(tcases[k], weight=w, barrier=True) for k in active]
-                # start from the current design with its weights pulled towards uniform (designed weights sit
-                # on the floor, where the softmax is saturated and no gradient can revive a link)
-                starts = [[(lambda p=res[0], x=res[1], b=b: p.blend_uniform(x, b)) for b in (0.2, 0.5, 0.0)]
-                          if res[0].free else [(lambda x=res[1]: x)] for res in cur]
-                _, cur, _, okf, notes_f = run(cases, starts, first_stable=effort == "fast")
+                # from a feasible point plain descent keeps every case stable; otherwise start from the current
+                # design with its weights pulled towards uniform (designed weights sit on the floor, where the
+                # softmax is saturated and no gradient can revive a link)
+                starts = [[(lambda x=res[1]: x)] if ok or not res[0].free else
+                          [(lambda p=res[0], x=res[1], b=b: p.blend_uniform(x, b)) for b in (0.2, 0.5, 0.0)]
+                          for res, ok in zip(cur, feasible)]
+                _, new_cur, _, okf, notes_f = run(cases, starts, first_stable=effort == "fast")
                 if not okf:
                     notes += [f"fault-tolerant redesign failed (worst single failure ρ = {rhos.max():.5f}): " + x
                               for x in notes_f]
                     break
-                rhos_new = case_rhos(cur)
+                rhos_new = case_rhos(new_cur)
                 more = [k for k in range(len(tcases)) if rhos_new[k] >= 1.0 and k not in active]
                 if not more:
-                    Wd, gains = assemble(cur)
-                    tolerant = redesigned = True
-                    J = _nominal_objective(cur)
+                    cur = new_cur
+                    tolerant, redesigned = True, "+fault-set"
                     break
                 active += more
+                # problems whose start was feasible restart from it with the larger set; the others go on
+                cur = [c if ok else nc for c, nc, ok in zip(cur, new_cur, feasible)]
             else:
                 notes.append("fault-tolerant redesign: the set of unstable single failures did not settle")
-        else:
-            tolerant = bool(tcases)
+        if redesigned:
+            Wd, gains = assemble(cur)
+            J = _nominal_objective(cur)
     method = {"paper": "paper-weights+optimal-K", "designed": "designed-W+K", "per-hdv": "per-hdv-W+K"}[weights]
-    if redesigned:
-        method += "+fault-set"
+    method += redesigned
     return certified_design(scenario, method, Wd, gains, reason="; ".join(notes), objective=float(J),
                             seconds=time.perf_counter() - t0, fault_tolerant=tolerant)
 
 
 def default_design(scenario: Scenario) -> Design:
-    """The design the simulator and the runtime use when none is given: ``design_scenario`` with its defaults."""
+    """The design the simulator and the runtime use when none is given: ``design_scenario`` with its
+    defaults (effort "fast": nominal optimum, made fault tolerant by blending towards local gains)."""
     return design_scenario(scenario)
 
 

@@ -267,3 +267,18 @@ def test_no_designed_mode_is_left_marginal(load):
     d = D.design_scenario(s, fault_tolerant=False)
     assert d.certified
     assert d.spectral_radius < 0.9999, d.rho
+
+
+def test_fast_default_design_is_fault_tolerant_where_the_optimum_is_not(load):
+    """platoon-16: the MSE-optimal nominal gains leave tolerated single failures unstable; the on-the-fly
+    default blends towards local Kalman gains until every tolerated failure is certified stable, and its
+    nominal MSE stays between the optimum's and the local gains'."""
+    s = load("platoon-16")
+    nominal = D.design_scenario(s, fault_tolerant=False)
+    assert any(c.tolerated and c.spectral_radius >= 1.0 for c in D.fault_cases(s, nominal))
+    d = D.default_design(s)
+    assert d.fault_tolerant and d.certified and "fault-blend" in d.method
+    cases = [c for c in D.fault_cases(s, d) if c.tolerated]
+    assert cases and all(c.spectral_radius < 1.0 and c.certified for c in cases)
+    mse = lambda x: float(D.steady_state(s, x).mse.mean())  # noqa: E731
+    assert mse(nominal) <= mse(d) <= mse(D.simple_design(s))
