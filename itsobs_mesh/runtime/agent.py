@@ -101,25 +101,18 @@ def load_setup(path: str | Path) -> AgentSetup:
 
 
 def default_design(scenario: "Scenario"):
-    """The design ``simulate`` uses when none is given (name resolved at run time: design.py evolves)."""
-    from itsobs_mesh import design as d
+    """The design ``simulate`` uses when none is given (imported lazily: a launched agent needs no scipy)."""
+    from itsobs_mesh.design import default_design as design_default
 
-    for name in ("default_design", "simple_design", "design_scenario"):
-        fn = getattr(d, name, None)
-        if callable(fn):
-            return fn(scenario)
-    raise RuntimeError("itsobs_mesh.design provides no default design function")
+    return design_default(scenario)
 
 
 def load_params(scenario: "Scenario", design_file: str | Path | None = None) -> ObserverParams:
     """Observer parameters from a ``--design`` file, or of the default design (as ``simulate``)."""
     if design_file is not None:
-        from itsobs_mesh import design as d
+        from itsobs_mesh.design import load_design
 
-        loader = getattr(d, "load_design", None)
-        if loader is None:
-            raise ValueError(f"--design {design_file}: this build cannot load design files yet")
-        return loader(design_file, scenario).params(scenario)
+        return load_design(design_file, scenario).params(scenario)
     return default_design(scenario).params(scenario)
 
 
