@@ -46,6 +46,7 @@ class NeighbourGate:
     forget: float = GATE_FORGET
     scale: dict[int, np.ndarray] = field(default_factory=dict)  # source l -> (N,) s_lh (NaN: l does not sense h)
     flagged: dict[int, int] = field(default_factory=dict)  # j -> steps with at least one dropped block
+    _cache: dict = field(default_factory=dict, repr=False)
 
     def filter(self, A: np.ndarray, me: int, estimates: Mapping[int, np.ndarray],
                meas: Mapping[int, Measurement]) -> tuple[dict[int, np.ndarray], list[int]]:
@@ -54,39 +55,65 @@ class NeighbourGate:
         step k ``me`` holds (its own and its neighbours', keyed by sensing AV).  Neighbour j is judged
         by every source but its own.  Returns the estimates and who was flagged."""
         own = estimates.get(me)
-        sources = {l: q for l, q in meas.items() if q.C.shape[0]}
+        sources = [(l, q) for l, q in meas.items() if q.C.shape[0]]
         if own is None or not sources:
             return dict(estimates), []
         N, m = self.N, self.m
-        own_b = own.reshape(N, m)
-        pred = {j: np.einsum("hab,hb->ha", A, x.reshape(N, m)).reshape(-1) for j, x in estimates.items()}
-        judge = {}
-        for l, q in sources.items():
-            rows = np.abs(q.C.reshape(q.C.shape[0], N, m)).sum(axis=2) > 0  # (p, N) component -> HDV
-            sensed = rows.any(axis=0)
-            noise = np.array([np.trace(q.R[np.ix_(rows[:, h], rows[:, h])]) for h in range(N)])
-
-            def innov2(p: np.ndarray, q=q, rows=rows) -> np.ndarray:
-                return (rows * ((q.y - q.C @ p) ** 2)[:, None]).sum(axis=0)  # (N,) ‖ν_h‖²
-
-            own2 = innov2(pred[me])
-            s = self.scale.get(l)
-            s = np.where(sensed, own2, np.nan) if s is None else s
-            judge[l] = (sensed, np.maximum(s, noise), innov2)
-            self.scale[l] = np.where(sensed, np.where(np.isnan(s), own2, s + self.forget * (own2 - s)), np.nan)
+        S = len(sources)
+        ls = np.array([l for l, _ in sources])
+        C_all, G, noise, sensed = self._stacked(sources)
+        js = list(estimates)
+        X = np.stack([estimates[j] for j in js])
+        pred = np.einsum("hab,jhb->jha", A, X.reshape(len(js), N, m)).reshape(len(js), N * m)  # predicted to step k
+        y_all = np.concatenate([q.y for _, q in sources])
+        e2 = ((y_all[None, :] - pred @ C_all.T) ** 2) @ G  # (J, S·N): ‖ν_h‖² of each estimate against each source
+        me_row = js.index(me)
+        own2 = e2[me_row]
+        nan = np.full(N, np.nan)
+        s_all = np.concatenate([self.scale.get(int(l), nan) for l in ls])
+        s_all = np.where(np.isnan(s_all), own2, s_all)  # a new source: its first own innovation
+        jarr = np.array(js)
+        judged = np.repeat((jarr[:, None] != ls[None, :]) & (jarr != me)[:, None], N, axis=1)  # not by itself
+        limit = self.sigmas**2 * np.maximum(s_all, noise)
+        wild = (judged & sensed[None, :] & (e2 > limit[None, :])).reshape(len(js), S, N).any(axis=1)
+        new = np.where(sensed, s_all + self.forget * (own2 - s_all), np.nan).reshape(S, N)
+        for l, row in zip(ls, new):
+            self.scale[int(l)] = row
         out: dict[int, np.ndarray] = {}
         flagged: list[int] = []
-        for j, x in estimates.items():
-            wild = np.zeros(N, dtype=bool)
-            if j != me:
-                for l, (sensed, s, innov2) in judge.items():
-                    if l != j:
-                        wild |= sensed & (innov2(pred[j]) > self.sigmas**2 * s)
-            if wild.any():
+        own_b = own.reshape(N, m)
+        for r, j in enumerate(js):
+            x = estimates[j]
+            if wild[r].any():
                 xb = x.reshape(N, m).copy()
-                xb[wild] = own_b[wild]
+                xb[wild[r]] = own_b[wild[r]]
                 x = xb.reshape(-1)
                 flagged.append(j)
                 self.flagged[j] = self.flagged.get(j, 0) + 1
             out[j] = x
         return out, flagged
+
+    def _stacked(self, sources: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For the sources' sensors stacked: C_all (P, Nm), the component → (source, HDV) map G (P, S·N),
+        tr(R_h) per (source, HDV) and which of them are sensed; cached while the sources' matrices stay
+        the same objects (the world and the codec's matrix cache reuse them)."""
+        key = tuple(l for l, _ in sources)
+        hit = self._cache.get(key)
+        if hit is not None and all(c is q.C and r is q.R for (c, r), (_, q) in zip(hit[0], sources)):
+            return hit[1]
+        N, m = self.N, self.m
+        Cs, Gs, noise = [], [], []
+        S = len(sources)
+        for t, (_, q) in enumerate(sources):
+            rows = np.abs(q.C.reshape(q.C.shape[0], N, m)).sum(axis=2) > 0  # (p, N)
+            g = np.zeros((q.C.shape[0], S * N))
+            g[:, t * N:(t + 1) * N] = rows
+            Cs.append(q.C)
+            Gs.append(g)
+            noise.extend(np.trace(q.R[np.ix_(rows[:, h], rows[:, h])]) for h in range(N))
+        G = np.vstack(Gs)
+        stacked = (np.vstack(Cs), G, np.array(noise), G.any(axis=0))
+        if len(self._cache) > 64:  # fault states come and go: keep the cache small
+            self._cache.clear()
+        self._cache[key] = ([(q.C, q.R) for _, q in sources], stacked)
+        return stacked

@@ -7,7 +7,7 @@ in-process simulator and the runtime's world process produce identical data for 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,10 +22,10 @@ class SensorModel:
     av: str
     C: np.ndarray  # p × Nm
     sigma: np.ndarray  # p
+    R: np.ndarray = field(init=False, repr=False)  # diag(σ²), built once: every reading shares it
 
-    @property
-    def R(self) -> np.ndarray:
-        return np.diag(self.sigma**2)
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "R", np.diag(self.sigma**2))
 
 
 def sensor_models(scenario: Scenario) -> dict[str, SensorModel]:
