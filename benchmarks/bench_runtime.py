@@ -21,7 +21,7 @@ world's overruns, each agent's peak RSS and CPU time (sampled from /proc).
 agents accepted) beside the paper's Table 1 (links × communication rate per step).
 
 The design is ``simple_design`` (local Kalman gains): speed does not depend on the gains, and the
-default design of a 32-AV scenario takes minutes to compute.
+default design of a 32-AV scenario takes ~20 s to compute.
 """
 
 from __future__ import annotations
