@@ -413,6 +413,11 @@ def generate_test_pki(directory: str | Path, hosts: Sequence[str] = ("127.0.0.1"
             _ca_openssl(files, days)
         _leaf_openssl(files, san, days)
     elif backend == "cryptography":
+        try:
+            import cryptography  # noqa: F401
+        except ImportError:
+            raise SecurityConfigError("no `openssl` on PATH and the cryptography package is not installed: "
+                                      "install one (pip install 'itsobs-mesh[secure]')") from None
         _pki_cryptography(files, san, days, new_ca=ca is None)
     else:
         raise SecurityConfigError(f"backend {backend!r}: expected auto, openssl or cryptography")
