@@ -44,9 +44,11 @@ class NeighbourGate:
     m: int  # states per HDV
     sigmas: float = GATE_SIGMAS
     forget: float = GATE_FORGET
-    scale: dict[int, np.ndarray] = field(default_factory=dict)  # source l -> (N,) s_lh (NaN: l does not sense h)
+    scale: dict[int, np.ndarray] = field(default_factory=dict)  # source l -> (N,) s_lh, see scales()
     flagged: dict[int, int] = field(default_factory=dict)  # j -> steps with at least one dropped block
     _cache: dict = field(default_factory=dict, repr=False)
+    _s_key: tuple | None = field(default=None, repr=False)  # the sources whose scales _s_all holds
+    _s_all: np.ndarray | None = field(default=None, repr=False)
 
     def filter(self, A: np.ndarray, me: int, estimates: Mapping[int, np.ndarray],
                meas: Mapping[int, Measurement]) -> tuple[dict[int, np.ndarray], list[int]]:
@@ -59,51 +61,57 @@ class NeighbourGate:
         if own is None or not sources:
             return dict(estimates), []
         N, m = self.N, self.m
-        S = len(sources)
-        ls = np.array([l for l, _ in sources])
-        C_all, G, noise, sensed = self._stacked(sources)
-        js = list(estimates)
+        js = tuple(estimates)
+        CA, G, noise, sensed, judged, me_row = self._stacked(A, me, js, sources)
         X = np.stack([estimates[j] for j in js])
-        pred = np.einsum("hab,jhb->jha", A, X.reshape(len(js), N, m)).reshape(len(js), N * m)  # predicted to step k
         y_all = np.concatenate([q.y for _, q in sources])
-        e2 = ((y_all[None, :] - pred @ C_all.T) ** 2) @ G  # (J, S·N): ‖ν_h‖² of each estimate against each source
-        me_row = js.index(me)
+        e2 = ((y_all[None, :] - X @ CA.T) ** 2) @ G  # (J, S·N): ‖y_l − C_l A x̂_j‖²_h for each source l, HDV h
         own2 = e2[me_row]
-        nan = np.full(N, np.nan)
-        s_all = np.concatenate([self.scale.get(int(l), nan) for l in ls])
-        s_all = np.where(np.isnan(s_all), own2, s_all)  # a new source: its first own innovation
-        jarr = np.array(js)
-        judged = np.repeat((jarr[:, None] != ls[None, :]) & (jarr != me)[:, None], N, axis=1)  # not by itself
-        limit = self.sigmas**2 * np.maximum(s_all, noise)
-        wild = (judged & sensed[None, :] & (e2 > limit[None, :])).reshape(len(js), S, N).any(axis=1)
-        new = np.where(sensed, s_all + self.forget * (own2 - s_all), np.nan).reshape(S, N)
-        for l, row in zip(ls, new):
-            self.scale[int(l)] = row
-        out: dict[int, np.ndarray] = {}
+        s_all = self._scales(tuple(l for l, _ in sources), own2)
+        wild = (judged & (e2 > (self.sigmas**2 * np.maximum(s_all, noise))[None, :])).reshape(len(js), -1, N).any(axis=1)
+        self._s_all = np.where(sensed, s_all + self.forget * (own2 - s_all), np.nan)
+        out = dict(estimates)
         flagged: list[int] = []
-        own_b = own.reshape(N, m)
-        for r, j in enumerate(js):
-            x = estimates[j]
-            if wild[r].any():
-                xb = x.reshape(N, m).copy()
-                xb[wild[r]] = own_b[wild[r]]
-                x = xb.reshape(-1)
-                flagged.append(j)
-                self.flagged[j] = self.flagged.get(j, 0) + 1
-            out[j] = x
+        for r in np.flatnonzero(wild.any(axis=1)):
+            j = js[r]
+            xb = out[j].reshape(N, m).copy()
+            xb[wild[r]] = own.reshape(N, m)[wild[r]]
+            out[j] = xb.reshape(-1)
+            flagged.append(j)
+            self.flagged[j] = self.flagged.get(j, 0) + 1
         return out, flagged
 
-    def _stacked(self, sources: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """For the sources' sensors stacked: C_all (P, Nm), the component → (source, HDV) map G (P, S·N),
-        tr(R_h) per (source, HDV) and which of them are sensed; cached while the sources' matrices stay
-        the same objects (the world and the codec's matrix cache reuse them)."""
-        key = tuple(l for l, _ in sources)
+    def _scales(self, key: tuple, own2: np.ndarray) -> np.ndarray:
+        """The scales s_lh of the current sources as one vector (kept as such while the sources stay the
+        same; written back per source when they change); a new source starts at its own innovation."""
+        if key != self._s_key:
+            if self._s_key is not None:
+                for l, row in zip(self._s_key, self._s_all.reshape(len(self._s_key), self.N)):
+                    self.scale[l] = row
+            nan = np.full(self.N, np.nan)
+            self._s_key = key
+            self._s_all = np.concatenate([self.scale.get(l, nan) for l in key])
+        return np.where(np.isnan(self._s_all), own2, self._s_all)
+
+    def scales(self) -> dict[int, np.ndarray]:
+        """s_lh per source l (NaN where l does not sense h)."""
+        out = dict(self.scale)
+        if self._s_key is not None:
+            out.update(zip(self._s_key, self._s_all.reshape(len(self._s_key), self.N)))
+        return out
+
+    def _stacked(self, A: np.ndarray, me: int, js: tuple, sources: list):
+        """What only depends on who is heard and on the sensors' matrices, cached: C_all·A_big (the stacked
+        sensors applied to the prediction), the component → (source, HDV) map G (P, S·N), tr(R_h) and
+        "sensed" per (source, HDV), the (J, S·N) mask of who may judge whom (not ``me``, not itself), and
+        ``me``'s row.  The world and the codec's matrix cache hand the same matrix objects every step."""
+        key = (me, js, tuple(l for l, _ in sources))
         hit = self._cache.get(key)
-        if hit is not None and all(c is q.C and r is q.R for (c, r), (_, q) in zip(hit[0], sources)):
-            return hit[1]
+        if hit is not None and hit[0] is A and all(c is q.C and r is q.R for (c, r), (_, q) in zip(hit[1], sources)):
+            return hit[2]
         N, m = self.N, self.m
-        Cs, Gs, noise = [], [], []
         S = len(sources)
+        Cs, Gs, noise = [], [], []
         for t, (_, q) in enumerate(sources):
             rows = np.abs(q.C.reshape(q.C.shape[0], N, m)).sum(axis=2) > 0  # (p, N)
             g = np.zeros((q.C.shape[0], S * N))
@@ -112,8 +120,15 @@ class NeighbourGate:
             Gs.append(g)
             noise.extend(np.trace(q.R[np.ix_(rows[:, h], rows[:, h])]) for h in range(N))
         G = np.vstack(Gs)
-        stacked = (np.vstack(Cs), G, np.array(noise), G.any(axis=0))
+        sensed = G.any(axis=0)
+        A_big = np.zeros((N * m, N * m))
+        for h in range(N):
+            A_big[h * m:(h + 1) * m, h * m:(h + 1) * m] = A[h]
+        ls = np.array([l for l, _ in sources])
+        jarr = np.array(js)
+        judged = np.repeat((jarr[:, None] != ls[None, :]) & (jarr != me)[:, None], N, axis=1) & sensed[None, :]
+        stacked = (np.vstack(Cs) @ A_big, G, np.array(noise), sensed, judged, js.index(me))
         if len(self._cache) > 64:  # fault states come and go: keep the cache small
             self._cache.clear()
-        self._cache[key] = ([(q.C, q.R) for _, q in sources], stacked)
+        self._cache[key] = (A, [(q.C, q.R) for _, q in sources], stacked)
         return stacked
