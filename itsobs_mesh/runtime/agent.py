@@ -58,7 +58,7 @@ from itsobs_mesh.observer import Measurement, ObserverParams, observer_step
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime import faults as rfaults
 from itsobs_mesh.runtime.keys import Keys, check_id
-from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
+from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session, put_reliably
 
 if TYPE_CHECKING:  # imported lazily: an agent started by the launcher never loads scipy/networkx
     from itsobs_mesh.faults import FaultState
@@ -526,7 +526,7 @@ class Agent:
                             self.me, step, ", ".join(missed), self.stall_timeout)
             if step == reading.steps:
                 final = codec.AvMessage(step + 1, self.me, self.est, None, time.time())
-                session.put(self.keys.final(self.me), codec.encode_av_message(final))
+                put_reliably(session, self.keys.final(self.me), codec.encode_av_message(final))
                 self.done = True
         return 0
 

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime.session import put_reliably
 from itsobs_mesh.runtime.keys import Keys
 
 if TYPE_CHECKING:  # launcher side only; agents never import scipy/networkx
@@ -361,7 +362,7 @@ class WorldFaults:
                 continue
             c = codec.Control(reply["control"]["cmd"], reply["control"]["args"])
             self.timeline.update(c)
-            session.put(self.keys.ctl(FAULT), codec.encode_control(c))
+            put_reliably(session, self.keys.ctl(FAULT), codec.encode_control(c))
             self.applied.append((step, f.describe()))
 
 
@@ -535,7 +536,7 @@ class FaultCoordinator:
                     cleared=[{"hdv": a.hdv, "avs": list(a.avs)} for a in cleared])
         control = codec.Control(f.kind, args)
         if not scheduled:  # the world publishes scheduled ones itself, just before its tick
-            self.session.put(self.keys.ctl(FAULT), codec.encode_control(control))
+            put_reliably(self.session, self.keys.ctl(FAULT), codec.encode_control(control))
         log.info("fault at step %d: %s", at, f.describe())
         return {"ok": True, "at": at, "text": f.describe(), "control": {"cmd": control.command, "args": args},
                 "alarms_raised": args["raised"], "alarms_cleared": args["cleared"]}
@@ -560,13 +561,13 @@ class FaultCoordinator:
         args = {"step": step, "kind": kind, "target": target, "text": text, "level": level, "boundary": False,
                 "data": data or {}}
         try:
-            self.session.put(self.keys.ctl(EVENT), codec.encode_control(codec.Control("event", args)))
+            put_reliably(self.session, self.keys.ctl(EVENT), codec.encode_control(codec.Control("event", args)))
         except Exception as exc:
             log.warning("event publish failed: %s", exc)
 
     def publish_state(self) -> None:
         args = {"at": self.step, "seq": self.seq, "state": self.arc_state().to_json()}
-        self.session.put(self.keys.ctl(STATE), codec.encode_control(codec.Control(STATE, args)))
+        put_reliably(self.session, self.keys.ctl(STATE), codec.encode_control(codec.Control(STATE, args)))
 
     def _wait_joined(self, av: str) -> None:
         """Until the new process's token is present and it sees its live neighbours (bounded)."""

@@ -56,7 +56,7 @@ from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent import AgentSetup, load_params, setup_logging
 from itsobs_mesh.runtime.faults import FaultCoordinator, FaultRequestError, ProcessOps, signal_child
 from itsobs_mesh.runtime.keys import Keys, new_run_id
-from itsobs_mesh.runtime.session import Liveliness, default_config, free_ports, make_config, open_session
+from itsobs_mesh.runtime.session import Liveliness, default_config, free_ports, make_config, open_session, put_reliably
 
 MODES = ("lockstep", "realtime")
 TOPOLOGIES = ("mesh", "router")
@@ -373,7 +373,7 @@ def run_scenario(
             if on_ready is not None:
                 on_ready({"run_id": run_id, "endpoints": ep, "workdir": str(workdir),
                           "pids": {c.name: c.proc.pid for c in children.items}})
-            session.put(keys.ctl("run"), codec.encode_control(codec.Control("start")))
+            put_reliably(session, keys.ctl("run"), codec.encode_control(codec.Control("start")))
             coord.started = True
             limit = run_timeout if run_timeout is not None else (
                 join_timeout + 30.0 + steps * (scn.dt * 1.5 if mode == "realtime" else 0.5))
@@ -385,7 +385,7 @@ def run_scenario(
                 coord.poll()  # fault requests (inject, the world's schedule) and liveliness changes
                 p = latest["p"]
                 if p is None and time.monotonic() - last_start > 1.0:  # a start sent too early is repeated
-                    session.put(keys.ctl("run"), codec.encode_control(codec.Control("start")))
+                    put_reliably(session, keys.ctl("run"), codec.encode_control(codec.Control("start")))
                     last_start = time.monotonic()
                 if p is not None and p.done:
                     break
@@ -399,7 +399,7 @@ def run_scenario(
             world.expected_exit = True
             for c in children.items:
                 c.expected_exit = True
-            session.put(keys.ctl("stop"), codec.encode_control(codec.Control("stop")))
+            put_reliably(session, keys.ctl("stop"), codec.encode_control(codec.Control("stop")))
             extras = {id(c) for c, _ in extra_child}
             if not children.wait_all(10.0, [c for c in children.items if id(c) not in extras]):
                 raise RunError(f"run {run_id}: children did not exit after ctl/stop")
@@ -422,7 +422,7 @@ def run_scenario(
         finally:
             if failed:
                 try:
-                    session.put(keys.ctl("stop"), codec.encode_control(codec.Control("stop")))
+                    put_reliably(session, keys.ctl("stop"), codec.encode_control(codec.Control("stop")))
                 except Exception:
                     pass
             token.undeclare()

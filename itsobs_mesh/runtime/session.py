@@ -164,6 +164,19 @@ class Liveliness:
         self._sub.undeclare()
 
 
+def put_reliably(session: zenoh.Session, key: str, payload: bytes) -> None:
+    """Put a message that must not be lost: run control (``ctl/``: faults, fault states, events,
+    start/stop) and an AV's final posterior.
+
+    Zenoh's default congestion control for ``put`` is *drop*: when a subscriber's link is backed up
+    (its process busy, a loaded machine) the router silently drops messages to it.  A lost
+    ``ctl/fault`` leaves that AV with a stale fault timeline (seen once in CI: an AV still heard a
+    neighbour after its scheduled link-down).  Control messages block instead; same priority as the
+    data, so they keep their place in the order (a fault still precedes the tick it applies to).
+    """
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def open_session(conf: zenoh.Config) -> zenoh.Session:
     """Open a session, turning Zenoh's error (e.g. a port already in use) into SessionConfigError."""
     try:
