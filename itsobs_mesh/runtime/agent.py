@@ -68,6 +68,7 @@ log = logging.getLogger("itsobs_mesh.agent")
 
 OWNER_GRACE_S = 3.0  # the launcher's token (or the world's, after the last step) must stay away this long
 WORLD_TIMEOUT_S = 30.0  # mid-run, the world's token may stay away this long (a cut host link) before the agent leaves
+FAULT_WAIT_S = 5.0  # how long a tick may wait for the fault the world announced before it
 REJOIN_GAP = 20  # cut off from the world for more ticks than this, the AV restarts from its neighbours' estimates
 LOCKSTEP_AHEAD = 2  # a neighbour may be at most this many steps ahead of our last completed step
 REALTIME_AHEAD = 50  # in realtime a slow agent may lag the others by this many steps
@@ -130,6 +131,7 @@ class Counters:
     wait_nbrs_s: float = 0.0  # wall time spent waiting for neighbours' messages
     work_s: float = 0.0  # wall time spent publishing and computing in the step loop
     rejoins: int = 0  # times the AV was cut off for > REJOIN_GAP ticks and restarted from its neighbours
+    fault_lag: int = 0  # ticks that named a fault which had not arrived within FAULT_WAIT_S
 
 
 @dataclass
@@ -167,6 +169,7 @@ class Agent:
         self.fault_seed = setup.seed
         self.faults: FaultState | rfaults.FaultTimeline | None = None  # None = nominal: every heard message is used
         self.timeline = rfaults.FaultTimeline()  # fed by ctl/fault and ctl/fault-state (runtime/faults.py)
+        self._fault_given_up = -1  # the newest announced fault seq we stopped waiting for
         self.fresh = False  # joined a running run (restart): no estimate of its own until it heard a neighbour
         self.rejoin = rejoin  # started into a running run: before its first tick any step may be current
         self._appeared: dict[str, float] = {}  # monotonic time each AV's token last appeared
@@ -399,6 +402,22 @@ class Agent:
                 cond.wait(0.2)
         return None
 
+    def _await_fault(self, step: int, seq: int) -> None:
+        """The world announced fault ``seq`` before this tick but it has not reached us yet: wait for it
+        (bounded) so that this step applies the same fault state as the world and ``simulate``."""
+        deadline = time.monotonic() + FAULT_WAIT_S
+        with self.inbox.cond:
+            while self.timeline.seq < seq and not self.stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    with self._lock:
+                        self.counters.fault_lag += 1
+                    log.warning("agent %s: step %d: fault %d announced by the world has not arrived after %g s; "
+                                "going on with fault %d", self.me, step, seq, FAULT_WAIT_S, self.timeline.seq)
+                    self._fault_given_up = seq  # wait once per fault, not at every tick
+                    return
+                self.inbox.cond.wait(min(left, 0.1))
+
     def _loop(self, session, pub) -> int:
         cond = self.inbox.cond
         while not self.stop.is_set():
@@ -432,6 +451,8 @@ class Agent:
             self._t_tick = t_recv
             self.started = True
             self.lost_world = False
+            if reading.fault_seq > max(self.timeline.seq, self._fault_given_up):
+                self._await_fault(step, reading.fault_seq)
             self.steps_total = reading.steps
             realtime = reading.deadline_ms > 0
             self.mode = "realtime" if realtime else "lockstep"

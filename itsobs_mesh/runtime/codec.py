@@ -56,6 +56,7 @@ class SensorReading:
     measurement: Measurement | None = field(default=None, repr=False)  # None: the AV has no sensors
     tick_at: float = 0.0  # world's wall clock when the step started
     deadline_ms: float = 0.0  # realtime mode: how long the AV waits for neighbours; 0 = lockstep
+    fault_seq: int = -1  # the newest fault the world announced (ctl/fault seq) before this tick; -1: none
 
 
 @dataclass(frozen=True)
@@ -240,11 +241,11 @@ def decode_av_message(payload: bytes, *, sender: str | None = None, dim: int | N
 
 def encode_sensor(r: SensorReading) -> bytes:
     return _pack("sensor", {"k": r.step, "av": r.av, "n": r.steps, "m": _pack_measurement(r.measurement),
-                            "at": float(r.tick_at), "dl": float(r.deadline_ms)})
+                            "at": float(r.tick_at), "dl": float(r.deadline_ms), "fs": int(r.fault_seq)})
 
 
 def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = None) -> SensorReading:
-    o = _unpack(payload, "sensor", {"k", "av", "n", "m", "at", "dl"})
+    o = _unpack(payload, "sensor", {"k", "av", "n", "m", "at", "dl", "fs"})
     who = _str(o, "av")
     if av is not None and who != av:
         raise CodecError(f"sensor reading for AV {who!r} arrived on the key of AV {av!r}")
@@ -254,7 +255,7 @@ def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = No
     step, steps = _int(o, "k", 1), _int(o, "n", 1)
     if step > steps:
         raise CodecError(f"step {step} is past the run's {steps} steps")
-    return SensorReading(step, who, steps, _unpack_measurement(o["m"], dim), _float(o, "at"), dl)
+    return SensorReading(step, who, steps, _unpack_measurement(o["m"], dim), _float(o, "at"), dl, _int(o, "fs", -1))
 
 
 # Truth --------------------------------------------------------------------------

@@ -319,12 +319,17 @@ class WorldProcess:
         # the tick time is stamped at publication; it only feeds latency statistics, so the
         # readings carry the preparation time plus at most one step
         now = time.time()
-        sensors = {a: codec.encode_sensor(codec.SensorReading(k, a, self.steps, readings.get(a), now, self.deadline_ms))
-                   for a in self.ids}
-        return k, x, truth, sensors
+        seq = self.faults.timeline.seq
+        return k, x, truth, readings, now, seq, self._encode_sensors(k, readings, now, seq)
+
+    def _encode_sensors(self, k: int, readings: dict, now: float, seq: int) -> dict[str, bytes]:
+        return {a: codec.encode_sensor(codec.SensorReading(k, a, self.steps, readings.get(a), now, self.deadline_ms, seq))
+                for a in self.ids}
 
     def _publish(self, prepared, sensor_pubs, truth_pub) -> None:
-        k, x, truth, sensors = prepared
+        k, x, truth, readings, now, seq, sensors = prepared
+        if self.faults.timeline.seq != seq:  # a fault was announced since: the ticks name it (agents wait for it)
+            sensors = self._encode_sensors(k, readings, now, self.faults.timeline.seq)
         self.truth[k] = x
         truth_pub.put(truth)
         for a, pub in sensor_pubs.items():
