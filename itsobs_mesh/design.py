@@ -401,7 +401,7 @@ class _SubCase:
     support: np.ndarray  # (na, na) bool: weight support
     W: np.ndarray  # (na, na) fixed weights renormalised on the case
     omega: np.ndarray  # (na,)
-    perturb: np.ndarray  # (na·r, na·r) I ⊗ the sub's perturbation
+    perturb: np.ndarray  # (r, r) the sub's per-AV perturbation, added to every diagonal block of Σ
 
 
 def _sub_case(sub: _Sub, case: _Case) -> _SubCase:
@@ -414,7 +414,7 @@ def _sub_case(sub: _Sub, case: _Case) -> _SubCase:
     W = np.where(case.hears, sub.W0, 0.0)[np.ix_(a, a)]
     s = W.sum(axis=1, keepdims=True)
     W = W / np.where(s > 0, s, 1.0)
-    return _SubCase(a, h, D, Rt, case.hears[np.ix_(a, a)], W, sub.omega[a], np.kron(np.eye(len(a)), sub.perturb))
+    return _SubCase(a, h, D, Rt, case.hears[np.ix_(a, a)], W, sub.omega[a], sub.perturb)
 
 
 def _dlyap_pair(Phi: np.ndarray, S1: np.ndarray, S2: np.ndarray | None):
@@ -462,7 +462,9 @@ def _evaluate(F, Q, sc: _SubCase, K: np.ndarray, W: np.ndarray, gamma: float, gr
     T = np.einsum("iac,iclb->ialb", K, sc.Rt, optimize=True)
     S4 = S4 + np.einsum("ialc,lbc->ialb", T, K)
     Sigma = S4.reshape(na * r, na * r)
-    Sigma = 0.5 * (Sigma + Sigma.T) + sc.perturb  # constant: the gradients below are unchanged
+    Sigma = 0.5 * (Sigma + Sigma.T)
+    diag = np.arange(na)
+    Sigma.reshape(na, r, na, r)[diag, :, diag, :] += sc.perturb  # I ⊗ perturbation; constant: gradients unchanged
     Om = np.kron(np.diag(sc.omega), I)
     try:
         P, Y = _dlyap_pair(Phi, Sigma, Om)

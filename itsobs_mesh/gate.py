@@ -44,7 +44,7 @@ class NeighbourGate:
     m: int  # states per HDV
     sigmas: float = GATE_SIGMAS
     forget: float = GATE_FORGET
-    scale: dict[int, np.ndarray] = field(default_factory=dict)  # source l -> (N,) s_lh, see scales()
+    scale: dict[int, np.ndarray] = field(default_factory=dict)  # source l -> (N,) s_lh of sources no longer heard
     flagged: dict[int, int] = field(default_factory=dict)  # j -> steps with at least one dropped block
     _cache: dict = field(default_factory=dict, repr=False)
     _s_key: tuple | None = field(default=None, repr=False)  # the sources whose scales _s_all holds
@@ -92,13 +92,6 @@ class NeighbourGate:
             self._s_key = key
             self._s_all = np.concatenate([self.scale.get(l, nan) for l in key])
         return np.where(np.isnan(self._s_all), own2, self._s_all)
-
-    def scales(self) -> dict[int, np.ndarray]:
-        """s_lh per source l (NaN where l does not sense h)."""
-        out = dict(self.scale)
-        if self._s_key is not None:
-            out.update(zip(self._s_key, self._s_all.reshape(len(self._s_key), self.N)))
-        return out
 
     def _stacked(self, A: np.ndarray, me: int, js: tuple, sources: list):
         """What only depends on who is heard and on the sensors' matrices, cached: C_all·A_big (the stacked

@@ -35,7 +35,7 @@ class SimulationResult:
     truth: np.ndarray = field(repr=False)  # (steps+1, Nm)
     events: tuple[tuple[int, str], ...] = ()
     alarms: tuple[Alarm, ...] = ()
-    gate_flags: dict = field(default_factory=dict)  # {av: {neighbour: steps its estimate was clipped}} (gate.py)
+    gate_flags: dict = field(default_factory=dict)  # {av: {neighbour: steps with a block of its estimate not used}} (gate.py)
 
     def diverged(self) -> list[str]:
         return [av for a, av in enumerate(self.scenario.av_ids) if is_diverged(self.mse[1:, a])]

@@ -101,20 +101,13 @@ def load_setup(path: str | Path) -> AgentSetup:
     return setup
 
 
-def default_design(scenario: "Scenario"):
-    """The design ``simulate`` uses when none is given (imported lazily: a launched agent needs no scipy)."""
-    from itsobs_mesh.design import default_design as design_default
-
-    return design_default(scenario)
-
-
 def load_params(scenario: "Scenario", design_file: str | Path | None = None) -> ObserverParams:
-    """Observer parameters from a ``--design`` file, or of the default design (as ``simulate``)."""
-    if design_file is not None:
-        from itsobs_mesh.design import load_design
+    """Observer parameters from a ``--design`` file, or of the default design (as ``simulate``); design.py
+    is imported here only: an agent started by the launcher gets its parameters and never loads scipy."""
+    from itsobs_mesh.design import default_design, load_design
 
-        return load_design(design_file, scenario).params(scenario)
-    return default_design(scenario).params(scenario)
+    design = default_design(scenario) if design_file is None else load_design(design_file, scenario)
+    return design.params(scenario)
 
 
 @dataclass
@@ -177,7 +170,6 @@ class Agent:
         self.absent_last: tuple[str, ...] = ()
         self.counters = Counters()
         self.gate = NeighbourGate(params.N, params.m)  # validation in depth: wild neighbour estimates (gate.py)
-        self.gate_flags: dict[str, int] = {}
         self.inbox = _Inbox()
         self.stop = threading.Event()
         self.k = 0  # last completed step
@@ -355,7 +347,7 @@ class Agent:
     def status(self) -> dict:
         with self._lock:
             c = dict(self.counters.__dict__)
-            flags = dict(self.gate_flags)
+            counts = dict(self.gate.flagged)  # one C-level copy (atomic under the GIL) of what the step loop grows
         return {
             "av": self.me, "run": self.keys.run, "pid": os.getpid(), "step": self.k,
             "steps": self.steps_total, "mode": self.mode, "ready": self.ready(), "done": self.done,
@@ -364,7 +356,7 @@ class Agent:
             "world_seen": bool(self.live and self.live.is_alive("world", "world")),
             "present_nbrs": sorted(self.live.present("av") & (set(self.in_nbrs) | set(self.out_nbrs))) if self.live else [],
             "fault_seq": self.timeline.seq, "certificate": self.params.certificate,
-            "gate_flags": flags, **c,
+            "gate_flags": {self.ids[j]: n for j, n in counts.items()}, **c,
         }
 
     # ----------------------------------------------------------------- the step loop
@@ -511,13 +503,10 @@ class Agent:
                 if not fresh:
                     estimates, flagged = self.gate.filter(self.params.A, self.i, estimates, meas)
                     for jj in flagged:
-                        j = self.ids[jj]
-                        with self._lock:
-                            self.gate_flags[j] = self.gate_flags.get(j, 0) + 1
-                        if self.gate_flags[j] in (1, 10, 100, 1000):
+                        if self.gate.flagged[jj] in (1, 10, 100, 1000):
                             log.warning("agent %s: step %d: neighbour %s's estimate is far outside this AV's innovation "
-                                        "statistics (%d time(s)); its wild blocks are not used", self.me, step, j,
-                                        self.gate_flags[j])
+                                        "statistics (%d time(s)); its wild blocks are not used", self.me, step,
+                                        self.ids[jj], self.gate.flagged[jj])
                 self.est = observer_step(self.params, self.i, estimates, meas).posterior
                 self.fresh = False
             if fresh:  # its first message, now with an estimate (the others skip it at its restart step)

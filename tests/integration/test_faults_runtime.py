@@ -20,7 +20,7 @@ import pytest
 
 from itsobs_mesh.design import simple_design
 from itsobs_mesh.metrics import hdv_errors
-from itsobs_mesh.runtime.agent import default_design
+from itsobs_mesh.design import default_design
 from itsobs_mesh.runtime.launcher import run_scenario
 from itsobs_mesh.scenario import load_scenario
 from itsobs_mesh.simulate import simulate

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from itsobs_mesh.runtime.agent import default_design
+from itsobs_mesh.design import default_design
 from itsobs_mesh.runtime.launcher import ExtraProcess, RunError, run_scenario
 from itsobs_mesh.scenario import load_scenario
 from itsobs_mesh.simulate import simulate
