@@ -62,16 +62,21 @@ class NeighbourGate:
             return dict(estimates), []
         N, m = self.N, self.m
         js = tuple(estimates)
-        CA, G, noise, sensed, judged, me_row = self._stacked(A, me, js, sources)
-        X = np.stack([estimates[j] for j in js])
+        CAT, G, noise, sensed, judged, me_row = self._stacked(A, me, js, sources)
+        X = np.array([estimates[j] for j in js])
         y_all = np.concatenate([q.y for _, q in sources])
-        e2 = ((y_all[None, :] - X @ CA.T) ** 2) @ G  # (J, S·N): ‖y_l − C_l A x̂_j‖²_h for each source l, HDV h
+        r = X @ CAT
+        r -= y_all
+        e2 = (r * r) @ G  # (J, S·N): ‖y_l − C_l A x̂_j‖²_h for each source l, HDV h
         own2 = e2[me_row]
         s_all = self._scales(tuple(l for l, _ in sources), own2)
-        wild = (judged & (e2 > (self.sigmas**2 * np.maximum(s_all, noise))[None, :])).reshape(len(js), -1, N).any(axis=1)
+        wild = judged & (e2 > self.sigmas**2 * np.maximum(s_all, noise))
         self._s_all = np.where(sensed, s_all + self.forget * (own2 - s_all), np.nan)
         out = dict(estimates)
         flagged: list[int] = []
+        if not wild.any():  # the common case: nobody is flagged
+            return out, flagged
+        wild = wild.reshape(len(js), -1, N).any(axis=1)
         for r in np.flatnonzero(wild.any(axis=1)):
             j = js[r]
             xb = out[j].reshape(N, m).copy()
@@ -94,7 +99,7 @@ class NeighbourGate:
         return np.where(np.isnan(self._s_all), own2, self._s_all)
 
     def _stacked(self, A: np.ndarray, me: int, js: tuple, sources: list):
-        """What only depends on who is heard and on the sensors' matrices, cached: C_all·A_big (the stacked
+        """What only depends on who is heard and on the sensors' matrices, cached: (C_all·A_big)ᵀ (the stacked
         sensors applied to the prediction), the component → (source, HDV) map G (P, S·N), tr(R_h) and
         "sensed" per (source, HDV), the (J, S·N) mask of who may judge whom (not ``me``, not itself), and
         ``me``'s row.  The world and the codec's matrix cache hand the same matrix objects every step."""
@@ -120,7 +125,7 @@ class NeighbourGate:
         ls = np.array([l for l, _ in sources])
         jarr = np.array(js)
         judged = np.repeat((jarr[:, None] != ls[None, :]) & (jarr != me)[:, None], N, axis=1) & sensed[None, :]
-        stacked = (np.vstack(Cs) @ A_big, G, np.array(noise), sensed, judged, js.index(me))
+        stacked = (np.ascontiguousarray((np.vstack(Cs) @ A_big).T), G, np.array(noise), sensed, judged, js.index(me))
         if len(self._cache) > 64:  # fault states come and go: keep the cache small
             self._cache.clear()
         self._cache[key] = (A, [(q.C, q.R) for _, q in sources], stacked)

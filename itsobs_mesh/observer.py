@@ -7,6 +7,12 @@ w̃ are AV i's weights renormalised over the neighbours it actually heard from (
 W stays row-stochastic on the surviving graph.  Weights and gains may differ per HDV (W_h, K_i^h);
 the estimate is the stacked vector of all N HDV states.  ``observer_step`` is a pure function: the
 in-process simulator and the Zenoh agents both call it, so their estimates agree to rounding.
+
+:class:`StepPlans` is the same step for one AV folded into one affine map per (who was heard, whose
+measurement is used): posterior = M [x̂_j]_j + G [y_l]_l with M = (I − K Σ_l C_lᵀC_l) [w̃_hj A_h]_j and
+G = [K C_lᵀ]_l, built once and reused while the heard set and the sensors stay the same (every step
+of a fault-free run).  ``simulate`` and the agents both step through it; ``observer_step`` is the
+equation-by-equation reference it is tested against (tests/property/test_step_plans.py).
 """
 
 from __future__ import annotations
@@ -69,17 +75,22 @@ def neighbours(params: ObserverParams, i: int) -> tuple[int, ...]:
     return tuple(int(j) for j in np.flatnonzero(params.hears[i]) if j != i)
 
 
-def predict(params: ObserverParams, i: int, estimates: Mapping[int, np.ndarray]) -> tuple[np.ndarray, tuple[int, ...], np.ndarray]:
-    """Eq. 5 over the estimates available (keys: AV indices, i itself normally among them)."""
-    N, m = params.N, params.m
-    usable = tuple(sorted(j for j in estimates if params.hears[i, j]))
+def renormalised_weights(params: ObserverParams, i: int, usable: tuple[int, ...]) -> np.ndarray:
+    """(N, len(usable)): AV i's weights over the AVs it heard, renormalised to sum 1 per HDV."""
     if not usable:
         raise ValueError(f"AV {params.av_ids[i]} has no estimate to predict from (not even its own)")
     w = params.W[:, i, list(usable)]  # (N, k)
     s = w.sum(axis=1, keepdims=True)
     # an HDV whose every surviving weight is zero (only possible with designed zero weights) falls back
     # to the plain average of what was heard
-    w = np.where(s > 0, w / np.where(s > 0, s, 1.0), 1.0 / len(usable))
+    return np.where(s > 0, w / np.where(s > 0, s, 1.0), 1.0 / len(usable))
+
+
+def predict(params: ObserverParams, i: int, estimates: Mapping[int, np.ndarray]) -> tuple[np.ndarray, tuple[int, ...], np.ndarray]:
+    """Eq. 5 over the estimates available (keys: AV indices, i itself normally among them)."""
+    N, m = params.N, params.m
+    usable = tuple(sorted(j for j in estimates if params.hears[i, j]))
+    w = renormalised_weights(params, i, usable)
     X = np.stack([np.asarray(estimates[j], dtype=float).reshape(N, m) for j in usable])  # (k, N, m)
     mixed = np.einsum("hk,khm->hm", w, X)
     prior = np.einsum("hab,hb->ha", params.A, mixed).reshape(N * m)
@@ -111,3 +122,67 @@ def observer_step(
     prior, heard, w = predict(params, i, estimates)
     post, measured = update(params, i, prior, measurements)
     return StepResult(prior, post, heard, measured, w)
+
+
+def _blockdiag(blocks: np.ndarray) -> np.ndarray:
+    """(N, m, m) blocks -> the (Nm, Nm) block-diagonal matrix."""
+    N, m, _ = blocks.shape
+    out = np.zeros((N * m, N * m))
+    for h in range(N):
+        out[h * m:(h + 1) * m, h * m:(h + 1) * m] = blocks[h]
+    return out
+
+
+@dataclass(frozen=True)
+class _Plan:
+    heard: tuple[int, ...]
+    measured: tuple[int, ...]
+    matrices: tuple[np.ndarray, ...]  # the C of each measured AV (identity-checked: a plan is for those sensors)
+    weights: np.ndarray  # (N, len(heard))
+    P: np.ndarray  # (Nm, len(heard)·Nm): the prior as one map of the stacked estimates
+    M: np.ndarray  # (Nm, len(heard)·Nm): the posterior's map of the stacked estimates
+    G: np.ndarray  # (Nm, Σ p_l): the posterior's map of the stacked measurements
+
+
+class StepPlans:
+    """AV i's observer step (eqs. 5–6) with the affine map of each (heard, measured) case cached."""
+
+    MAX_PLANS = 64  # fault states come and go: keep the cache small
+
+    def __init__(self, params: ObserverParams, i: int):
+        self.params = params
+        self.i = i
+        self._A = _blockdiag(params.A)
+        self._K = _blockdiag(params.K[i])
+        self._allowed = frozenset(neighbours(params, i)) | {i}
+        self._plans: dict[tuple, _Plan] = {}
+
+    def _plan(self, usable: tuple[int, ...], used: tuple[int, ...], measurements: Mapping[int, Measurement]) -> _Plan:
+        key = (usable, used)
+        plan = self._plans.get(key)
+        if plan is not None and all(c is measurements[j].C for c, j in zip(plan.matrices, used)):
+            return plan
+        p, dim = self.params, self.params.dim
+        w = renormalised_weights(p, self.i, usable)
+        P = np.hstack([_blockdiag(w[:, t, None, None] * p.A) for t in range(len(usable))])
+        Cs = [measurements[j].C for j in used]
+        F = np.eye(dim) - self._K @ sum((C.T @ C for C in Cs), np.zeros((dim, dim)))
+        G = np.hstack([self._K @ C.T for C in Cs]) if Cs else np.zeros((dim, 0))
+        plan = _Plan(usable, used, tuple(Cs), w, P, F @ P, G)
+        if len(self._plans) >= self.MAX_PLANS:
+            self._plans.clear()
+        self._plans[key] = plan
+        return plan
+
+    def step(self, estimates: Mapping[int, np.ndarray], measurements: Mapping[int, Measurement]) -> StepResult:
+        """``observer_step(params, i, estimates, measurements)``, to rounding."""
+        hears = self.params.hears[self.i]
+        usable = tuple(sorted(j for j in estimates if hears[j]))
+        used = tuple(sorted(j for j in measurements if j in self._allowed))
+        plan = self._plan(usable, used, measurements)
+        X = np.concatenate([estimates[j] for j in usable])
+        prior = plan.P @ X
+        post = plan.M @ X
+        if used:
+            post += plan.G @ np.concatenate([measurements[j].y for j in used])
+        return StepResult(prior, post, usable, used, plan.weights)

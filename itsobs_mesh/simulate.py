@@ -1,7 +1,7 @@
 """In-process reference run: the world and every AV's observer step in one loop, faults at their steps.
 
 Uses the very same ``World`` (truth, sensors), ``FaultState`` (what is delivered) and
-``observer_step`` (the math) as the distributed runtime, so a lockstep run over Zenoh reproduces it.
+observer step (``observer.StepPlans``) as the distributed runtime, so a lockstep run over Zenoh reproduces it.
 Message timing follows DESIGN.md §1: at step k AV j's message carries x̂_{j,k-1|k-1} and y_{j,k}.
 """
 
@@ -18,7 +18,7 @@ from itsobs_mesh.faults import FaultState
 from itsobs_mesh.gate import NeighbourGate
 from itsobs_mesh.metrics import hdv_errors, is_diverged, mse, phases, steady_state
 from itsobs_mesh.network import Network
-from itsobs_mesh.observer import Measurement, observer_step
+from itsobs_mesh.observer import Measurement, StepPlans
 from itsobs_mesh.scenario import Scenario
 from itsobs_mesh.world import World
 
@@ -101,6 +101,7 @@ def simulate(
 
     est: dict[int, np.ndarray] = {i: np.zeros(dim) for i in range(n)}
     gates = [NeighbourGate(N, params.m) for _ in range(n)]
+    plans = [StepPlans(params, i) for i in range(n)]
     state = FaultState()
     schedule: dict[int, list] = {}
     for f in scenario.faults:
@@ -155,7 +156,7 @@ def simulate(
                 inbox, _ = gates[i].filter(params.A, i, inbox, meas)
             if i not in est and me in readings:
                 meas[i] = readings[me]
-            new[i] = observer_step(params, i, inbox, meas).posterior
+            new[i] = plans[i].step(inbox, meas).posterior
         est.update(new)
         truth_out[k] = truth
         for i, e in est.items():

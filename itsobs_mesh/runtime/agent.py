@@ -17,7 +17,7 @@ What an agent does (DESIGN.md §1, §5):
    longer than ``--stall-timeout`` is given up on (counted as a miss, logged);
    *realtime*: until all are heard, the deadline passes, or the next tick arrives; each live
    in-neighbour not heard by then is a deadline miss, and its late message is dropped.
-3. Runs ``observer_step`` on what it heard (weights renormalised inside it), and after the run's
+3. Runs the observer step (``observer.StepPlans``, as ``simulate``) on what it heard (weights renormalised inside it), and after the run's
    last step publishes its final posterior on ``av/<me>/final``.
 
 Anything that does not decode or validate (codec errors, wrong sender for its key, a step too old
@@ -54,7 +54,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from itsobs_mesh.gate import NeighbourGate
-from itsobs_mesh.observer import Measurement, ObserverParams, observer_step
+from itsobs_mesh.observer import Measurement, ObserverParams, StepPlans
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime import faults as rfaults
 from itsobs_mesh.runtime.keys import Keys, check_id
@@ -150,7 +150,9 @@ class Agent:
         self.params = params
         self.i = setup.av_ids.index(me)
         self.ids = setup.av_ids
+        self._index = {a: j for j, a in enumerate(self.ids)}
         self.in_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[self.i, j])
+        self._sender_of = {keys.msg(j): j for j in self.in_nbrs}  # the keys this AV subscribes to -> sender
         self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
         self.dim = params.dim
         self.stall_timeout = stall_timeout
@@ -169,6 +171,7 @@ class Agent:
         self._t_tick = 0.0  # monotonic time the current step's tick arrived
         self.absent_last: tuple[str, ...] = ()
         self.counters = Counters()
+        self.plans = StepPlans(params, self.i)
         self.gate = NeighbourGate(params.N, params.m)  # validation in depth: wild neighbour estimates (gate.py)
         self.inbox = _Inbox()
         self.stop = threading.Event()
@@ -183,7 +186,9 @@ class Agent:
         self.exit_reason = ""
         self.live: Liveliness | None = None
         self._lock = threading.Lock()  # counters and status fields read by the queryable
+        self._awaited: set[str] | None = None  # whom the step loop waits for now (under inbox.cond)
         self._matrices = codec.MatrixCache()  # callbacks of one subscriber never run concurrently per key
+        self._own_matrices = codec.MatrixCache()  # the sensor's: the same (C, R) objects every step keep the gate's cache warm
 
     # ----------------------------------------------------------------- hooks for faults (issue 6)
     def set_faults(self, state: "FaultState | None", seed: int | None = None) -> None:
@@ -207,8 +212,9 @@ class Agent:
         paused or dead by the fault state, and present when this step's tick came (a neighbour that
         rejoins mid-step did not get that tick)."""
         faults = self.faults
-        return [j for j in self.in_nbrs if j not in got and self.live.is_alive("av", j)
-                and (not isinstance(faults, rfaults.FaultTimeline) or faults.waits_for(j, step))
+        present = self.live.present("av")
+        silent = faults.state_at(step).silent if isinstance(faults, rfaults.FaultTimeline) else ()
+        return [j for j in self.in_nbrs if j not in got and j in present and j not in silent
                 and self._appeared.get(j, 0.0) <= self._t_tick]
 
     def _sent(self, step: int) -> np.ndarray:
@@ -225,8 +231,8 @@ class Agent:
 
     def _on_msg(self, sample) -> None:
         key = str(sample.key_expr)
-        sender = self.keys.av_of(key, "msg")
-        if sender is None or sender not in self.in_nbrs:
+        sender = self._sender_of.get(key)
+        if sender is None:
             self._bad(key, "not the key of an in-neighbour")
             return
         try:
@@ -271,15 +277,18 @@ class Agent:
                     self.counters.received += 1
                 # wake the step loop only when this completes what it waits for (saves a context
                 # switch per neighbour message); liveliness changes and ticks wake it too
-                if m.step == self.k + 1 and not self._waiting(m.step, got):
-                    self.inbox.cond.notify_all()
+                awaited = self._awaited
+                if awaited is not None and m.step == self.k + 1 and sender in awaited:
+                    awaited.discard(sender)
+                    if not awaited:
+                        self.inbox.cond.notify_all()
                 return
         self._bad(key, reason)
 
     def _on_sensor(self, sample) -> None:
         key = str(sample.key_expr)
         try:
-            r = codec.decode_sensor(sample.payload.to_bytes(), av=self.me, dim=self.dim)
+            r = codec.decode_sensor(sample.payload.to_bytes(), av=self.me, dim=self.dim, cache=self._own_matrices)
         except codec.CodecError as exc:
             self._bad(key, str(exc))
             return
@@ -463,6 +472,7 @@ class Agent:
                     waiting = self._waiting(step, got)
                     if not waiting:
                         break
+                    self._awaited = set(waiting)  # a message only wakes us when it is the last of these
                     if any(s > step + (0 if realtime else 1) for s in self.inbox.sensors):
                         # realtime: the next tick is here, this step's deadline has passed; lockstep: a
                         # tick two steps on means the world went on without us (we were paused)
@@ -471,6 +481,7 @@ class Agent:
                     if left <= 0:
                         break
                     cond.wait(min(left, 0.2))
+                self._awaited = None
                 if self.stop.is_set():
                     break
                 got = self.inbox.msgs.pop(step, {})
@@ -482,19 +493,22 @@ class Agent:
                 meas[self.i] = reading.measurement
             heard, missed = [], []
             n_gone = n_undelivered = 0
+            # the fault state of this step, looked up once (a FaultTimeline's state, or a FaultState set directly)
+            arcs = faults.state_at(step) if isinstance(faults, rfaults.FaultTimeline) else faults
+            silent = arcs.silent if isinstance(faults, rfaults.FaultTimeline) else ()
+            present = self.live.present("av") if len(got) < len(self.in_nbrs) else ()
             for j in self.in_nbrs:
                 m = got.get(j)
                 if m is None:
-                    if self.live.is_alive("av", j) and (not isinstance(faults, rfaults.FaultTimeline)
-                                                        or faults.waits_for(j, step)):
+                    if j in present and j not in silent:
                         missed.append(j)
                     else:
                         n_gone += 1
                     continue
-                if faults is not None and not faults.delivered((j, self.me), step, seed, self.deadline_ms_nominal):
+                if arcs is not None and not arcs.delivered((j, self.me), step, seed, self.deadline_ms_nominal):
                     n_undelivered += 1
                     continue
-                jj = self.ids.index(j)
+                jj = self._index[j]
                 estimates[jj] = m.estimate
                 if m.measurement is not None:
                     meas[jj] = m.measurement
@@ -507,7 +521,7 @@ class Agent:
                             log.warning("agent %s: step %d: neighbour %s's estimate is far outside this AV's innovation "
                                         "statistics (%d time(s)); its wild blocks are not used", self.me, step,
                                         self.ids[jj], self.gate.flagged[jj])
-                self.est = observer_step(self.params, self.i, estimates, meas).posterior
+                self.est = self.plans.step(estimates, meas).posterior
                 self.fresh = False
             if fresh:  # its first message, now with an estimate (the others skip it at its restart step)
                 msg = codec.AvMessage(step, self.me, self._sent(step), reading.measurement, time.time())
@@ -626,7 +640,13 @@ def run_agent(args: argparse.Namespace) -> int:
         return 1
     quiet_gc()
     try:
-        rc = agent.run(session)
+        if os.environ.get("AGPROF") == agent.me:
+            import cProfile
+            pr = cProfile.Profile(time.thread_time); pr.enable()
+            rc = agent.run(session)
+            pr.disable(); pr.dump_stats(f"/tmp/prof/agent-{agent.me}.prof")
+        else:
+            rc = agent.run(session)
     finally:
         session.close()
     if agent.exit_reason and not agent.done:

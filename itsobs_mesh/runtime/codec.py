@@ -29,7 +29,8 @@ from itsobs_mesh.observer import Measurement
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD = 8 * 1024 * 1024  # bytes; a bigger payload is rejected before unpacking
-_DTYPES = {"<f8": np.dtype("<f8")}
+_F8 = np.dtype("<f8")
+_DTYPES = {"<f8": _F8}
 
 
 class CodecError(ValueError):
@@ -90,6 +91,16 @@ def _pack_array(a: np.ndarray) -> dict:
 
 def _unpack_array(obj: Any, what: str, shape: tuple[int | None, ...]) -> np.ndarray:
     """Decode one array and check its shape (None = any length on that axis) and finiteness."""
+    # the common case first, with the fewest Python operations (every AV decodes every neighbour's
+    # message each step): a float64 vector of the expected length, its bytes of the right size
+    if type(obj) is dict and len(obj) == 3 and len(shape) == 1:
+        s, b = obj.get("s"), obj.get("b")
+        if obj.get("d") == "<f8" and type(s) is list and len(s) == 1 and type(b) is bytes and type(s[0]) is int \
+                and (shape[0] is None or s[0] == shape[0]) and len(b) == 8 * s[0]:
+            a = np.frombuffer(b, dtype=_F8)
+            if not math.isfinite(a @ a) and not np.isfinite(a).all():  # a·a overflows only past 1e154
+                raise CodecError(f"{what}: contains NaN or Inf")
+            return a
     if not isinstance(obj, dict) or set(obj) != {"d", "s", "b"}:
         raise CodecError(f"{what}: not an array record")
     dt = _DTYPES.get(obj["d"]) if isinstance(obj["d"], str) else None
@@ -244,7 +255,8 @@ def encode_sensor(r: SensorReading) -> bytes:
                             "at": float(r.tick_at), "dl": float(r.deadline_ms), "fs": int(r.fault_seq)})
 
 
-def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = None) -> SensorReading:
+def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = None,
+                  cache: MatrixCache | None = None) -> SensorReading:
     o = _unpack(payload, "sensor", {"k", "av", "n", "m", "at", "dl", "fs"})
     who = _str(o, "av")
     if av is not None and who != av:
@@ -255,7 +267,8 @@ def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = No
     step, steps = _int(o, "k", 1), _int(o, "n", 1)
     if step > steps:
         raise CodecError(f"step {step} is past the run's {steps} steps")
-    return SensorReading(step, who, steps, _unpack_measurement(o["m"], dim), _float(o, "at"), dl, _int(o, "fs", -1))
+    return SensorReading(step, who, steps, _unpack_measurement(o["m"], dim, cache, who), _float(o, "at"), dl,
+                         _int(o, "fs", -1))
 
 
 # Truth --------------------------------------------------------------------------

@@ -115,6 +115,7 @@ class Liveliness:
                  on_change: Callable[[str, str, bool], None] | None = None):
         self._keys = keys
         self._present: set[tuple[str, str]] = set()
+        self._by_role: dict[str, set[str]] = {}  # the ids of _present per role (present() is on every step's path)
         self._ever: set[tuple[str, str]] = set()
         self._cond = threading.Condition()
         self._on_change = on_change
@@ -129,15 +130,17 @@ class Liveliness:
             if alive:
                 self._present.add(parsed)
                 self._ever.add(parsed)
+                self._by_role.setdefault(parsed[0], set()).add(parsed[1])
             else:
                 self._present.discard(parsed)
+                self._by_role.get(parsed[0], set()).discard(parsed[1])
             self._cond.notify_all()
         if self._on_change is not None:
             self._on_change(parsed[0], parsed[1], alive)
 
     def present(self, role: str) -> set[str]:
         with self._cond:
-            return {i for r, i in self._present if r == role}
+            return set(self._by_role.get(role, ()))
 
     def is_alive(self, role: str, ident: str) -> bool:
         with self._cond:

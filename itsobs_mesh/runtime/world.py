@@ -99,6 +99,7 @@ class WorldProcess:
         self.live: Liveliness | None = None
         self.faults = rfaults.WorldFaults(scenario.faults, keys)  # the [[fault]] schedule and fault states
         self.appeared_step: dict[str, int] = {}  # the world's step when each AV's token last appeared
+        self._awaited: set[str] | None = None  # lockstep: whom the barrier of step self.k waits for (under cond)
         self.session = None
 
     # ----------------------------------------------------------------- callbacks
@@ -122,8 +123,11 @@ class WorldProcess:
             if leaf == "msg":
                 self.per_step_msgs[s] += 1
                 self.latest[av] = max(self.latest[av], s)
-                if self.mode == "lockstep" and s == self.k and not self._waiting(s):
-                    self.cond.notify_all()  # the last one the barrier waits for
+                awaited = self._awaited
+                if s == self.k and awaited is not None and av in awaited:
+                    awaited.discard(av)
+                    if not awaited:
+                        self.cond.notify_all()  # the last one the barrier waits for
             else:
                 self.finals.add(av)
                 self.cond.notify_all()
@@ -367,12 +371,15 @@ class WorldProcess:
             while not self.stop.is_set():
                 waiting = self._waiting(k)
                 if not waiting:
+                    self._awaited = None
                     return
+                self._awaited = set(waiting)  # a message only wakes us when it is the last of these
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self.stalls += 1
                     log.warning("world: step %d: gave up waiting for %s after %.1f s", k, ", ".join(waiting),
                                 self.stall_timeout)
+                    self._awaited = None
                     return
                 self.cond.wait(min(left, 0.2))
 
