@@ -78,8 +78,6 @@ def _bare_agent(a) -> int:
         with cond:
             cond.notify_all()
 
-    if os.environ.get("BARE_DIRECT"):
-        return _bare_agent_direct(a, keys, ins, outs, pad)
     with zenoh.open(make_config(a.listen, a.connect, a.zenoh_config)) as s:
         subs = [s.declare_subscriber(keys.sensor(a.id), on_sensor), s.declare_subscriber(keys.all_ctl, on_ctl)]
         subs += [s.declare_subscriber(keys.msg(j), on_msg) for j in ins]
@@ -107,55 +105,6 @@ def _bare_agent(a) -> int:
         tok.undeclare()
         live.close()
         pub.undeclare()
-        for x in subs:
-            x.undeclare()
-    return 0
-
-
-def _bare_agent_direct(a, keys, ins, outs, pad) -> int:
-    import queue
-    import zenoh
-
-    from itsobs_mesh.runtime.session import Liveliness, make_config
-    q = queue.SimpleQueue()
-    def cb(tag):
-        def f(sample, put=q.put):
-            put((tag, sample.payload.to_bytes()))
-        return zenoh.handlers.Callback(f, indirect=False)
-    with zenoh.open(make_config(a.listen, a.connect, a.zenoh_config)) as s:
-        subs = [s.declare_subscriber(keys.sensor(a.id), cb("s")), s.declare_subscriber(keys.all_ctl, cb("c"))]
-        subs += [s.declare_subscriber(keys.msg(j), cb("m")) for j in ins]
-        pub = s.declare_publisher(keys.msg(a.id))
-        live = Liveliness(s, keys)
-        tok = s.liveliness().declare_token(keys.alive("av", a.id))
-        if live.wait_for({("world", "world"), *(("av", j) for j in set(ins) | set(outs))}, 60.0):
-            return 1
-        ready = s.liveliness().declare_token(keys.alive("ready", a.id))
-        k = 1
-        sensors = set(); got = {}
-        need = len(ins)
-        stop = False
-        while not stop:
-            while k not in sensors:
-                tag, b = q.get()
-                if tag == "c":
-                    stop = True; break
-                kk = struct.unpack_from("<I", b)[0]
-                if tag == "s": sensors.add(kk)
-                else: got[kk] = got.get(kk, 0) + 1
-            if stop: break
-            sensors.discard(k)
-            pub.put(struct.pack("<I", k) + pad)
-            while got.get(k, 0) < need:
-                tag, b = q.get()
-                if tag == "c":
-                    stop = True; break
-                kk = struct.unpack_from("<I", b)[0]
-                if tag == "s": sensors.add(kk)
-                else: got[kk] = got.get(kk, 0) + 1
-            got.pop(k, None)
-            k += 1
-        ready.undeclare(); tok.undeclare(); live.close(); pub.undeclare()
         for x in subs:
             x.undeclare()
     return 0

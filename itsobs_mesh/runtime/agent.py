@@ -17,8 +17,9 @@ What an agent does (DESIGN.md §1, §5):
    longer than ``--stall-timeout`` is given up on (counted as a miss, logged);
    *realtime*: until all are heard, the deadline passes, or the next tick arrives; each live
    in-neighbour not heard by then is a deadline miss, and its late message is dropped.
-3. Runs the observer step (``observer.StepPlans``, as ``simulate``) on what it heard (weights renormalised inside it), and after the run's
-   last step publishes its final posterior on ``av/<me>/final``.
+3. Runs the observer step (``observer.StepPlans``, as ``simulate``) on what it heard (weights
+   renormalised inside it), and after the run's last step publishes its final posterior on
+   ``av/<me>/final``.
 
 Anything that does not decode or validate (codec errors, wrong sender for its key, a step too old
 or too far ahead) is dropped, counted in ``decode_errors`` and logged once per message with the
@@ -640,13 +641,7 @@ def run_agent(args: argparse.Namespace) -> int:
         return 1
     quiet_gc()
     try:
-        if os.environ.get("AGPROF") == agent.me:
-            import cProfile
-            pr = cProfile.Profile(time.thread_time); pr.enable()
-            rc = agent.run(session)
-            pr.disable(); pr.dump_stats(f"/tmp/prof/agent-{agent.me}.prof")
-        else:
-            rc = agent.run(session)
+        rc = agent.run(session)
     finally:
         session.close()
     if agent.exit_reason and not agent.done:

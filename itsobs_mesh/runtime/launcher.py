@@ -380,8 +380,11 @@ def run_scenario(
             t_end = time.monotonic() + limit
             world = children.items[0]
             last_start = time.monotonic()
+            n_loop = 0
             while world.poll() is None:
-                _raise_if_crashed(children, skip=(world,))
+                n_loop += 1
+                if n_loop % 10 == 0:  # every 0.1 s: a waitpid per child at 100 Hz cost 3 % of a core at 32 AVs
+                    _raise_if_crashed(children, skip=(world,))
                 coord.poll()  # fault requests (inject, the world's schedule) and liveliness changes
                 p = latest["p"]
                 if p is None and time.monotonic() - last_start > 1.0:  # a start sent too early is repeated
