@@ -98,7 +98,7 @@ def _unpack_array(obj: Any, what: str, shape: tuple[int | None, ...]) -> np.ndar
         if obj.get("d") == "<f8" and type(s) is list and len(s) == 1 and type(b) is bytes and type(s[0]) is int \
                 and (shape[0] is None or s[0] == shape[0]) and len(b) == 8 * s[0]:
             a = np.frombuffer(b, dtype=_F8)
-            if not math.isfinite(a @ a) and not np.isfinite(a).all():  # a·a overflows only past 1e154
+            if not math.isfinite(a.sum()) and not np.isfinite(a).all():  # the sum overflows only near 1e308
                 raise CodecError(f"{what}: contains NaN or Inf")
             return a
     if not isinstance(obj, dict) or set(obj) != {"d", "s", "b"}:

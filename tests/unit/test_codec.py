@@ -117,11 +117,12 @@ def test_bad_av_messages_raise_codec_error(name):
         codec.decode_av_message(BAD[name], sender="a", dim=DIM)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
 def test_huge_finite_values_are_not_mistaken_for_inf():
-    """The decoder's fast finiteness test (x·x) overflows past 1e154: such a vector is still finite."""
-    m = codec.decode_av_message(codec.encode_av_message(av_msg(estimate=np.full(DIM, 1e200))), sender="a", dim=DIM)
-    assert np.all(m.estimate == 1e200)
-    for bad in (np.r_[np.full(DIM - 1, 1e200), np.nan], np.r_[np.full(DIM - 1, 1e200), -np.inf]):
+    """The decoder's fast finiteness test (the sum) overflows near 1e308: such a vector is still finite."""
+    m = codec.decode_av_message(codec.encode_av_message(av_msg(estimate=np.full(DIM, 1e308))), sender="a", dim=DIM)
+    assert np.all(m.estimate == 1e308)
+    for bad in (np.r_[np.full(DIM - 1, 1e308), np.nan], np.r_[np.full(DIM - 1, 1e308), -np.inf]):
         with pytest.raises(CodecError, match="NaN or Inf"):
             codec.decode_av_message(codec.encode_av_message(av_msg(estimate=bad)), sender="a", dim=DIM)
 
