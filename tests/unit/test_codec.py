@@ -117,7 +117,7 @@ def test_bad_av_messages_raise_codec_error(name):
         codec.decode_av_message(BAD[name], sender="a", dim=DIM)
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # overflow, inf - inf: the fallback decides
 def test_huge_finite_values_are_not_mistaken_for_inf():
     """The decoder's fast finiteness test (the sum) overflows near 1e308: such a vector is still finite."""
     m = codec.decode_av_message(codec.encode_av_message(av_msg(estimate=np.full(DIM, 1e308))), sender="a", dim=DIM)
