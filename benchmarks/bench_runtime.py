@@ -302,6 +302,8 @@ def runtime_realtime(path: Path, steps: int) -> dict:
     def ready(info):
         sampler.pids.update(info["pids"])
         sampler.pids["launcher+router"] = os.getpid()
+        t = os.times()
+        t0["launcher_cpu"] = t.user + t.system  # this process also ran the lockstep part: count from here
         t0["t"] = time.monotonic()
 
     res = run_scenario(path, mode="realtime", steps=steps, design=simple_design(scn), on_ready=ready,
@@ -315,6 +317,8 @@ def runtime_realtime(path: Path, steps: int) -> dict:
         "deadline_misses_total": sum(v or 0 for v in misses.values()),
         "deadline_misses_max_av": max(misses.items(), key=lambda kv: kv[1] or 0),
         "late_total": sum(row["late"] or 0 for row in s["per_av"].values()),
+        # per AV: first and last step with a miss — start-up transients vs misses mid-run
+        "miss_steps": {av: row["miss_steps"] for av, row in s["per_av"].items() if row.get("miss_steps")},
         "decode_errors_total": sum(row["decode_errors"] or 0 for row in s["per_av"].values()),
         "arc_steps": s["arcs"] * s["steps"],
         "world_overruns": s["world_overruns"],
@@ -324,7 +328,7 @@ def runtime_realtime(path: Path, steps: int) -> dict:
         "agent_cpu_s_mean": sum(sampler.cpu[n] for n in agents) / len(agents),
         "agent_cpu_pct_mean": 100 * sum(sampler.cpu[n] for n in agents) / len(agents) / s["wall_s"],
         "world_cpu_s": sampler.cpu.get("world"),
-        "launcher_cpu_s": sampler.cpu.get("launcher+router"),
+        "launcher_cpu_s": sum(os.times()[:2]) - t0["launcher_cpu"],
         "launcher_rss_mb": sampler.rss.get("launcher+router"),
         "messages_per_step": s["messages_per_step"], "deliveries_per_step": s["deliveries_per_step"],
         "arcs": s["arcs"], "n": s["n_avs"],
@@ -390,6 +394,12 @@ def main(argv=None) -> int:
         print(f"  deadline misses {r['deadline_misses_total']} of {r['arc_steps']} arc-steps (worst AV "
               f"{r['deadline_misses_max_av']}), late messages {r['late_total']}, decode errors "
               f"{r['decode_errors_total']}, world overruns {r['world_overruns']}, wall {r['wall_s']:.1f} s")
+        ms = r["miss_steps"]
+        if ms:
+            late_start = sorted(av for av, (f, l) in ms.items() if l > 20)
+            print(f"  AVs with misses: {len(ms)}; misses between steps {min(f for f, _ in ms.values())} and "
+                  f"{max(l for _, l in ms.values())}; AVs with a miss after step 20: {len(late_start)} "
+                  f"({', '.join(f'{av} {ms[av][0]}-{ms[av][1]}' for av in late_start) or 'none'})")
         print(f"  agent RSS peak max {r['agent_rss_mb_max']} MB, mean {r['agent_rss_mb_mean']:.1f} MB (target <= 80); "
               f"world {r['world_rss_mb']} MB")
         print(f"  agent CPU mean {r['agent_cpu_s_mean']:.2f} s ({r['agent_cpu_pct_mean']:.1f} % of one core); "

@@ -59,7 +59,8 @@ from itsobs_mesh.observer import Measurement, ObserverParams, StepPlans
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime import faults as rfaults
 from itsobs_mesh.runtime.keys import Keys, check_id
-from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session, put_reliably
+from itsobs_mesh.runtime.session import (Liveliness, SessionConfigError, make_config, on_network_thread, open_session,
+                                         put_reliably)
 
 if TYPE_CHECKING:  # imported lazily: an agent started by the launcher never loads scipy/networkx
     from itsobs_mesh.faults import FaultState
@@ -126,6 +127,8 @@ class Counters:
     work_s: float = 0.0  # wall time spent publishing and computing in the step loop
     rejoins: int = 0  # times the AV was cut off for > REJOIN_GAP ticks and restarted from its neighbours
     fault_lag: int = 0  # ticks that named a fault which had not arrived within FAULT_WAIT_S
+    miss_first: int | None = None  # the first and last step with a deadline miss (when they happen: start-up, a fault)
+    miss_last: int | None = None
 
 
 @dataclass
@@ -372,9 +375,9 @@ class Agent:
     # ----------------------------------------------------------------- the step loop
     def run(self, session) -> int:
         keys = self.keys
-        subs = [session.declare_subscriber(keys.sensor(self.me), self._on_sensor),
+        subs = [session.declare_subscriber(keys.sensor(self.me), on_network_thread(self._on_sensor)),
                 session.declare_subscriber(keys.all_ctl, self._on_ctl)]
-        subs += [session.declare_subscriber(keys.msg(j), self._on_msg) for j in self.in_nbrs]
+        subs += [session.declare_subscriber(keys.msg(j), on_network_thread(self._on_msg)) for j in self.in_nbrs]
         pub = session.declare_publisher(keys.msg(self.me))
         queryable = session.declare_queryable(keys.status(self.me), self._on_status)
         self.live = Liveliness(session, keys, self._on_alive)
@@ -443,6 +446,9 @@ class Agent:
                 rejoin = self.lost_world and skipped > REJOIN_GAP and bool(self.in_nbrs)
                 with self._lock:
                     self.counters.deadline_misses += skipped * len(self.in_nbrs)
+                    if self.in_nbrs:
+                        self.counters.miss_first = step if self.counters.miss_first is None else self.counters.miss_first
+                        self.counters.miss_last = nxt - 1
                     self.counters.rejoins += rejoin
                 if rejoin:  # cut off: our estimate is that many steps old, our neighbours' are current
                     self.fresh = True
@@ -541,6 +547,10 @@ class Agent:
                 self.absent_last = tuple(j for j in self.in_nbrs if j not in heard)
                 self.counters.skipped_gone += n_gone
                 self.counters.not_delivered += n_undelivered
+                if missed:
+                    if self.counters.miss_first is None:
+                        self.counters.miss_first = step
+                    self.counters.miss_last = step
                 if realtime:
                     self.counters.deadline_misses += len(missed)
                 elif missed:

@@ -167,6 +167,21 @@ class Liveliness:
         self._sub.undeclare()
 
 
+def on_network_thread(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """A subscriber callback run on Zenoh's receiving thread (``indirect=False``) instead of a Python
+    thread of its own — for the per-step data (ticks, neighbours' messages), whose callbacks are short
+    and only take the inbox's lock.
+
+    Measured (highway-32, realtime, 400 steps, two runs each): 155–171 deadline misses instead of
+    516–606, and ~5 % less CPU.  With the default every subscriber has its own Python thread fed by a
+    channel: an agent with 7 in-neighbours woke 8 threads per step, and on a loaded machine a woken
+    thread that waits for the CPU and then for the GIL turns into a late message.  (zenoh-python marks
+    ``indirect`` unstable; we pin its version.)  Control, liveliness and queries stay indirect: their
+    callbacks may take longer.
+    """
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 def put_reliably(session: zenoh.Session, key: str, payload: bytes) -> None:
     """Put a message that must not be lost: run control (``ctl/``: faults, fault states, events,
     start/stop) and an AV's final posterior.

@@ -46,7 +46,7 @@ from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime import faults as rfaults
 from itsobs_mesh.runtime.agent import OWNER_GRACE_S, install_signal_handlers, quiet_gc, setup_logging
 from itsobs_mesh.runtime.keys import Keys
-from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
+from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, on_network_thread, open_session
 
 log = logging.getLogger("itsobs_mesh.world")
 
@@ -240,7 +240,7 @@ class WorldProcess:
     def run(self, session) -> int:
         keys = self.keys
         self.session = session
-        subs = [session.declare_subscriber(keys.all_msgs, self._on_msg),
+        subs = [session.declare_subscriber(keys.all_msgs, on_network_thread(self._on_msg)),
                 session.declare_subscriber(keys.all_finals, self._on_final),
                 session.declare_subscriber(keys.all_ctl, self._on_ctl)]
         sensor_pubs = {a: session.declare_publisher(keys.sensor(a)) for a in self.ids}
