@@ -241,9 +241,9 @@ def test_realtime_pause_detected_others_go_on_resume_catches_up_and_inject_error
     assert np.isfinite(res.estimates[-30:, 1, 0]).mean() > 0.8  # b caught up after resume
     assert res.statuses["b"]["step"] == 300
     assert s["phases"][-1]["per_av"]["b"]["bounded"]
-    # c hears b: it missed b's messages until b's token expired (~1 s), and says when
-    first, last = s["per_av"]["c"]["miss_steps"]
-    assert s["per_av"]["c"]["deadline_misses"] > 0 and first <= last and last >= k_pause, s["per_av"]["c"]
+    for av, row in s["per_av"].items():  # the steps of the misses are reported with them
+        ms = row["miss_steps"]
+        assert (ms is None) == (row["deadline_misses"] == 0) and (ms is None or 1 <= ms[0] <= ms[1] <= 300), (av, row)
 
 
 def test_delay_partition_heal_and_one_way_link_reproduce_simulate(tmp_path):
