@@ -86,6 +86,14 @@ class NeighbourGate:
             self.flagged[j] = self.flagged.get(j, 0) + 1
         return out, flagged
 
+    def prepare(self, A: np.ndarray, me: int, estimates: Mapping[int, np.ndarray],
+                meas: Mapping[int, Measurement]) -> None:
+        """Build the cached structure ``filter`` will use for these heard AVs and sensors (same order),
+        without judging anyone or touching the scales."""
+        sources = [(l, q) for l, q in meas.items() if q.C.shape[0]]
+        if me in estimates and sources:
+            self._stacked(A, me, tuple(estimates), sources)
+
     def _scales(self, key: tuple, own2: np.ndarray) -> np.ndarray:
         """The scales s_lh of the current sources as one vector (kept as such while the sources stay the
         same; written back per source when they change); a new source starts at its own innovation."""

@@ -87,10 +87,16 @@ class AgentSetup:
     dt: float
     seed: int
     params: ObserverParams = field(repr=False)
+    # each sensing AV's (C, R) as the world sends them: the agent builds the step's caches before the
+    # clock starts (``Agent.prepare``) instead of all AVs paying for it together at step 1
+    sensors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario", params: ObserverParams) -> "AgentSetup":
-        return cls(scenario.name, scenario.av_ids, scenario.dt, scenario.seed, params)
+        from itsobs_mesh.world import sensor_models
+
+        sensors = {av: (sm.C, sm.R) for av, sm in sensor_models(scenario).items()}
+        return cls(scenario.name, scenario.av_ids, scenario.dt, scenario.seed, params, sensors)
 
 
 def load_setup(path: str | Path) -> AgentSetup:
@@ -373,7 +379,39 @@ class Agent:
         }
 
     # ----------------------------------------------------------------- the step loop
+    def prepare(self) -> None:
+        """Build, before the first tick, what the first step would otherwise build: the decoders' matrix
+        caches (seeded with the sensors' (C, R) as they arrive on the wire), the observer's plan and the
+        gate's structure for the nominal step (every in-neighbour heard), and every codec path once.
+
+        Measured why: in realtime all AVs start together, and a first step costing several times a
+        steady one, paid by 32 AVs at once on 2 cores, put AVs behind the clock for the first ~10 steps.
+        Changes no state the run uses (estimates, gate scales and counts stay as they are)."""
+        sensors = self.setup.sensors
+        for av, (C, R) in sensors.items():
+            cache = self._own_matrices if av == self.me else self._matrices
+            if av == self.me or av in self.in_nbrs:
+                cache.put(av, codec.pack_array(C), codec.pack_array(R), C, R)
+        dim = self.dim
+        # the nominal step, built as _loop builds it: own estimate first, then the neighbours in order
+        estimates: dict[int, np.ndarray] = {self.i: np.zeros(dim)}
+        meas: dict[int, Measurement] = {}
+        if self.me in sensors:
+            meas[self.i] = Measurement(np.zeros(sensors[self.me][0].shape[0]), *sensors[self.me])
+        for j in self.in_nbrs:
+            estimates[self._index[j]] = np.zeros(dim)
+            if j in sensors:
+                meas[self._index[j]] = Measurement(np.zeros(sensors[j][0].shape[0]), *sensors[j])
+        self.gate.prepare(self.params.A, self.i, estimates, meas)
+        self.plans.step(estimates, meas)
+        own = meas.get(self.i)
+        payload = codec.encode_av_message(codec.AvMessage(1, self.me, np.zeros(dim), own, time.time()))
+        codec.decode_av_message(payload, sender=self.me, dim=dim)
+        codec.decode_sensor(codec.encode_sensor(codec.SensorReading(1, self.me, 1, own, time.time(), 1.0, 0)),
+                            av=self.me, dim=dim)
+
     def run(self, session) -> int:
+        self.prepare()
         keys = self.keys
         subs = [session.declare_subscriber(keys.sensor(self.me), on_network_thread(self._on_sensor)),
                 session.declare_subscriber(keys.all_ctl, self._on_ctl)]

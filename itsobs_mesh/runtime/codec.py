@@ -84,7 +84,8 @@ class Control:
 # --------------------------------------------------------------------------- arrays
 
 
-def _pack_array(a: np.ndarray) -> dict:
+def pack_array(a: np.ndarray) -> dict:
+    """The array record of a message (what a decoder's MatrixCache compares)."""
     a = np.ascontiguousarray(a, dtype="<f8")
     return {"d": "<f8", "s": list(a.shape), "b": a.tobytes()}
 
@@ -123,7 +124,7 @@ def _unpack_array(obj: Any, what: str, shape: tuple[int | None, ...]) -> np.ndar
 def _pack_measurement(m: Measurement | None) -> dict | None:
     if m is None:
         return None
-    return {"y": _pack_array(m.y), "C": _pack_array(m.C), "R": _pack_array(m.R)}
+    return {"y": pack_array(m.y), "C": pack_array(m.C), "R": pack_array(m.R)}
 
 
 class MatrixCache:
@@ -223,7 +224,7 @@ def _str(obj: dict, name: str) -> str:
 
 
 def encode_av_message(m: AvMessage) -> bytes:
-    return _pack("av", {"k": m.step, "s": m.sender, "x": _pack_array(m.estimate),
+    return _pack("av", {"k": m.step, "s": m.sender, "x": pack_array(m.estimate),
                         "m": _pack_measurement(m.measurement), "at": float(m.sent_at)})
 
 
@@ -275,7 +276,7 @@ def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = No
 
 
 def encode_truth(t: Truth) -> bytes:
-    return _pack("truth", {"k": t.step, "x": _pack_array(t.x)})
+    return _pack("truth", {"k": t.step, "x": pack_array(t.x)})
 
 
 def decode_truth(payload: bytes, *, dim: int | None = None) -> Truth:
