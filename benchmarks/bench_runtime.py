@@ -7,7 +7,7 @@
 *Lockstep*: ``run_scenario(mode="lockstep")`` of the 4-, 16- and 32-AV scenarios, next to a *bare
 round* measured in the same invocation: the same processes (a hub, a world, one per AV) on the same
 loopback mesh, the same subscriptions (each AV to its in-neighbours and its sensor key, the world to
-every AV message), the same message sizes (those the codec produces for that scenario) and the same
+every AV message; data callbacks on Zenoh's receiving thread, as the runtime's), the same message sizes (those the codec produces for that scenario) and the same
 clock (the world publishes step k+1 once every AV published step k; an AV publishes on its sensor
 tick and waits for its in-neighbours) — but no codec, no observer math, no bookkeeping.  Its
 steps/s is the transport's own limit for this protocol; the ratio runtime/bare is the target
@@ -47,7 +47,7 @@ def _bare_agent(a) -> int:
     import zenoh
 
     from itsobs_mesh.runtime.keys import Keys
-    from itsobs_mesh.runtime.session import Liveliness, make_config
+    from itsobs_mesh.runtime.session import Liveliness, make_config, on_network_thread
 
     zenoh.init_log_from_env_or("error")
     keys = Keys(a.run)
@@ -79,8 +79,9 @@ def _bare_agent(a) -> int:
             cond.notify_all()
 
     with zenoh.open(make_config(a.listen, a.connect, a.zenoh_config)) as s:
-        subs = [s.declare_subscriber(keys.sensor(a.id), on_sensor), s.declare_subscriber(keys.all_ctl, on_ctl)]
-        subs += [s.declare_subscriber(keys.msg(j), on_msg) for j in ins]
+        subs = [s.declare_subscriber(keys.sensor(a.id), on_network_thread(on_sensor)),
+                s.declare_subscriber(keys.all_ctl, on_ctl)]
+        subs += [s.declare_subscriber(keys.msg(j), on_network_thread(on_msg)) for j in ins]
         pub = s.declare_publisher(keys.msg(a.id))
         live = Liveliness(s, keys)
         tok = s.liveliness().declare_token(keys.alive("av", a.id))
@@ -114,7 +115,7 @@ def _bare_world(a) -> int:
     import zenoh
 
     from itsobs_mesh.runtime.keys import Keys
-    from itsobs_mesh.runtime.session import Liveliness, make_config
+    from itsobs_mesh.runtime.session import Liveliness, make_config, on_network_thread
 
     zenoh.init_log_from_env_or("error")
     keys = Keys(a.run)
@@ -130,7 +131,7 @@ def _bare_world(a) -> int:
             cond.notify_all()
 
     with zenoh.open(make_config(a.listen, a.connect, a.zenoh_config)) as s:
-        sub = s.declare_subscriber(keys.all_msgs, on_msg)
+        sub = s.declare_subscriber(keys.all_msgs, on_network_thread(on_msg))
         pubs = {av: s.declare_publisher(keys.sensor(av)) for av in ids}
         truth = s.declare_publisher(keys.truth)
         live = Liveliness(s, keys)

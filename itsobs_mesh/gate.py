@@ -30,7 +30,7 @@ from typing import Mapping
 
 import numpy as np
 
-from itsobs_mesh.observer import Measurement
+from itsobs_mesh.observer import Measurement, block_diagonal
 
 GATE_SIGMAS = 10.0  # honest neighbours whose error variance is r× ours exceed it with P ≈ exp(−100/r) per step
 GATE_FORGET = 0.02
@@ -127,9 +127,7 @@ class NeighbourGate:
             noise.extend(np.trace(q.R[np.ix_(rows[:, h], rows[:, h])]) for h in range(N))
         G = np.vstack(Gs)
         sensed = G.any(axis=0)
-        A_big = np.zeros((N * m, N * m))
-        for h in range(N):
-            A_big[h * m:(h + 1) * m, h * m:(h + 1) * m] = A[h]
+        A_big = block_diagonal(A)
         ls = np.array([l for l, _ in sources])
         jarr = np.array(js)
         judged = np.repeat((jarr[:, None] != ls[None, :]) & (jarr != me)[:, None], N, axis=1) & sensed[None, :]

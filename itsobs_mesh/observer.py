@@ -5,14 +5,14 @@
 
 w̃ are AV i's weights renormalised over the neighbours it actually heard from (DESIGN.md §1), so
 W stays row-stochastic on the surviving graph.  Weights and gains may differ per HDV (W_h, K_i^h);
-the estimate is the stacked vector of all N HDV states.  ``observer_step`` is a pure function: the
-in-process simulator and the Zenoh agents both call it, so their estimates agree to rounding.
+the estimate is the stacked vector of all N HDV states.  ``observer_step`` is a pure function, the
+equations as written.
 
 :class:`StepPlans` is the same step for one AV folded into one affine map per (who was heard, whose
 measurement is used): posterior = M [x̂_j]_j + G [y_l]_l with M = (I − K Σ_l C_lᵀC_l) [w̃_hj A_h]_j and
 G = [K C_lᵀ]_l, built once and reused while the heard set and the sensors stay the same (every step
-of a fault-free run).  ``simulate`` and the agents both step through it; ``observer_step`` is the
-equation-by-equation reference it is tested against (tests/property/test_step_plans.py).
+of a fault-free run).  The in-process simulator and the Zenoh agents both step through it, so their
+estimates agree exactly; it equals ``observer_step`` to rounding (tests/property/test_step_plans.py).
 """
 
 from __future__ import annotations
@@ -124,7 +124,7 @@ def observer_step(
     return StepResult(prior, post, heard, measured, w)
 
 
-def _blockdiag(blocks: np.ndarray) -> np.ndarray:
+def block_diagonal(blocks: np.ndarray) -> np.ndarray:
     """(N, m, m) blocks -> the (Nm, Nm) block-diagonal matrix."""
     N, m, _ = blocks.shape
     out = np.zeros((N * m, N * m))
@@ -152,8 +152,7 @@ class StepPlans:
     def __init__(self, params: ObserverParams, i: int):
         self.params = params
         self.i = i
-        self._A = _blockdiag(params.A)
-        self._K = _blockdiag(params.K[i])
+        self._K = block_diagonal(params.K[i])
         self._allowed = frozenset(neighbours(params, i)) | {i}
         self._plans: dict[tuple, _Plan] = {}
 
@@ -164,7 +163,7 @@ class StepPlans:
             return plan
         p, dim = self.params, self.params.dim
         w = renormalised_weights(p, self.i, usable)
-        P = np.hstack([_blockdiag(w[:, t, None, None] * p.A) for t in range(len(usable))])
+        P = np.hstack([block_diagonal(w[:, t, None, None] * p.A) for t in range(len(usable))])
         Cs = [measurements[j].C for j in used]
         F = np.eye(dim) - self._K @ sum((C.T @ C for C in Cs), np.zeros((dim, dim)))
         G = np.hstack([self._K @ C.T for C in Cs]) if Cs else np.zeros((dim, 0))
