@@ -14,8 +14,9 @@ steps/s is the transport's own limit for this protocol; the ratio runtime/bare i
 (≥ 0.7).  Runs alternate bare/runtime ``--reps`` times and the best of each is kept (the machine is
 shared; the best is the least disturbed).
 
-*Realtime*: 32 AVs (highway-32) at dt = 0.05 s for ``--rt-steps`` steps: deadline misses, the
-world's overruns, each agent's peak RSS and CPU time (sampled from /proc).
+*Realtime*: 32 AVs (highway-32) at dt = 0.05 s for ``--rt-steps`` steps: deadline misses (and the
+first and last step each AV missed at: a start-up transient or a burst mid-run), the world's overruns,
+each agent's peak RSS and CPU time (sampled from /proc).
 
 *Messages*: measured messages per step (world-side count) and deliveries per step (sum of what the
 agents accepted) beside the paper's Table 1 (links × communication rate per step).
