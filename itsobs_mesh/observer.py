@@ -175,13 +175,20 @@ class StepPlans:
 
     def step(self, estimates: Mapping[int, np.ndarray], measurements: Mapping[int, Measurement]) -> StepResult:
         """``observer_step(params, i, estimates, measurements)``, to rounding."""
+        plan, X, post = self._posterior(estimates, measurements)
+        return StepResult(plan.P @ X, post, plan.heard, plan.measured, plan.weights)
+
+    def posterior(self, estimates: Mapping[int, np.ndarray], measurements: Mapping[int, Measurement]) -> np.ndarray:
+        """Only x̂_{i,k|k} of :meth:`step` (what the simulator and the agents use: no prior computed)."""
+        return self._posterior(estimates, measurements)[2]
+
+    def _posterior(self, estimates: Mapping[int, np.ndarray], measurements: Mapping[int, Measurement]):
         hears = self.params.hears[self.i]
         usable = tuple(sorted(j for j in estimates if hears[j]))
         used = tuple(sorted(j for j in measurements if j in self._allowed))
         plan = self._plan(usable, used, measurements)
         X = np.concatenate([estimates[j] for j in usable])
-        prior = plan.P @ X
         post = plan.M @ X
         if used:
             post += plan.G @ np.concatenate([measurements[j].y for j in used])
-        return StepResult(prior, post, usable, used, plan.weights)
+        return plan, X, post

@@ -156,7 +156,7 @@ def simulate(
                 inbox, _ = gates[i].filter(params.A, i, inbox, meas)
             if i not in est and me in readings:
                 meas[i] = readings[me]
-            new[i] = plans[i].step(inbox, meas).posterior
+            new[i] = plans[i].posterior(inbox, meas)
         est.update(new)
         truth_out[k] = truth
         for i, e in est.items():

@@ -566,7 +566,7 @@ class Agent:
                             log.warning("agent %s: step %d: neighbour %s's estimate is far outside this AV's innovation "
                                         "statistics (%d time(s)); its wild blocks are not used", self.me, step,
                                         self.ids[jj], self.gate.flagged[jj])
-                self.est = self.plans.step(estimates, meas).posterior
+                self.est = self.plans.posterior(estimates, meas)
                 self.fresh = False
             if fresh:  # its first message, now with an estimate (the others skip it at its restart step)
                 msg = codec.AvMessage(step, self.me, self._sent(step), reading.measurement, time.time())

@@ -47,6 +47,7 @@ def test_plans_equal_the_reference_step(setup, data):
         np.testing.assert_allclose(got.weights, want.weights, rtol=0, atol=1e-15)
         np.testing.assert_allclose(got.prior, want.prior, rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(got.posterior, want.posterior, rtol=1e-12, atol=1e-9)
+        assert np.array_equal(plans.posterior(est, meas), got.posterior)
 
 
 def test_a_plan_is_for_its_sensors_matrices(load):
