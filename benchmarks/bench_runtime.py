@@ -7,7 +7,7 @@
 *Lockstep*: ``run_scenario(mode="lockstep")`` of the 4-, 16- and 32-AV scenarios, next to a *bare
 round* measured in the same invocation: the same processes (a hub, a world, one per AV) on the same
 loopback mesh, the same subscriptions (each AV to its in-neighbours and its sensor key, the world to
-every AV message; data callbacks on Zenoh's receiving thread, as the runtime's), the same message sizes (those the codec produces for that scenario) and the same
+every AV message; the AVs' data callbacks on Zenoh's receiving thread, as the runtime's), the same message sizes (those the codec produces for that scenario) and the same
 clock (the world publishes step k+1 once every AV published step k; an AV publishes on its sensor
 tick and waits for its in-neighbours) — but no codec, no observer math, no bookkeeping.  Its
 steps/s is the transport's own limit for this protocol; the ratio runtime/bare is the target
@@ -116,7 +116,7 @@ def _bare_world(a) -> int:
     import zenoh
 
     from itsobs_mesh.runtime.keys import Keys
-    from itsobs_mesh.runtime.session import Liveliness, make_config, on_network_thread
+    from itsobs_mesh.runtime.session import Liveliness, make_config
 
     zenoh.init_log_from_env_or("error")
     keys = Keys(a.run)
@@ -132,7 +132,7 @@ def _bare_world(a) -> int:
             cond.notify_all()
 
     with zenoh.open(make_config(a.listen, a.connect, a.zenoh_config)) as s:
-        sub = s.declare_subscriber(keys.all_msgs, on_network_thread(on_msg))
+        sub = s.declare_subscriber(keys.all_msgs, on_msg)  # as the runtime's world
         pubs = {av: s.declare_publisher(keys.sensor(av)) for av in ids}
         truth = s.declare_publisher(keys.truth)
         live = Liveliness(s, keys)
@@ -324,6 +324,7 @@ def runtime_realtime(path: Path, steps: int) -> dict:
         "decode_errors_total": sum(row["decode_errors"] or 0 for row in s["per_av"].values()),
         "arc_steps": s["arcs"] * s["steps"],
         "world_overruns": s["world_overruns"],
+        "world_fanout_max_ms": s.get("world_fanout_max_ms"), "world_fanout_slow_steps": s.get("world_fanout_slow_steps"),
         "agent_rss_mb_max": max(sampler.rss[n] for n in agents),
         "agent_rss_mb_mean": sum(sampler.rss[n] for n in agents) / len(agents),
         "world_rss_mb": sampler.rss.get("world"),
@@ -396,6 +397,8 @@ def main(argv=None) -> int:
         print(f"  deadline misses {r['deadline_misses_total']} of {r['arc_steps']} arc-steps (worst AV "
               f"{r['deadline_misses_max_av']}), late messages {r['late_total']}, decode errors "
               f"{r['decode_errors_total']}, world overruns {r['world_overruns']}, wall {r['wall_s']:.1f} s")
+        print(f"  the world's tick fan-out (first to last sensor put): longest {r['world_fanout_max_ms']:.1f} ms; "
+              f"steps over dt/4: {r['world_fanout_slow_steps']}")
         ms = r["miss_steps"]
         if ms:
             late_start = sorted(av for av, (f, l) in ms.items() if l > 20)

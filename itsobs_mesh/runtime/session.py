@@ -169,8 +169,8 @@ class Liveliness:
 
 def on_network_thread(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
     """A subscriber callback run on Zenoh's receiving thread (``indirect=False``) instead of a Python
-    thread of its own — for the per-step data (ticks, neighbours' messages), whose callbacks are short
-    and only take the inbox's lock.
+    thread of its own — for an agent's per-step data (its ticks, its neighbours' messages), whose
+    callbacks are short and only take the inbox's lock.
 
     Measured (highway-32, realtime, 400 steps, two runs each): 155–171 deadline misses instead of
     516–606, and ~5 % less CPU.  With the default every subscriber has its own Python thread fed by a

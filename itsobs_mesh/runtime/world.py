@@ -46,7 +46,7 @@ from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime import faults as rfaults
 from itsobs_mesh.runtime.agent import OWNER_GRACE_S, install_signal_handlers, quiet_gc, setup_logging
 from itsobs_mesh.runtime.keys import Keys
-from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, on_network_thread, open_session
+from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
 
 log = logging.getLogger("itsobs_mesh.world")
 
@@ -92,6 +92,8 @@ class WorldProcess:
         self.decode_errors = 0
         self.k = 0
         self.overruns = 0
+        self.fanout_max_s = 0.0  # longest time from a tick's first to its last sensor put
+        self.fanout_slow: list[int] = []  # realtime: steps whose fan-out took more than a quarter of dt
         self.stalls = 0
         self.t_start = self.t_end = None
         self.done = False
@@ -233,6 +235,7 @@ class WorldProcess:
             "messages_per_step": float(counts.mean()) if counts.size else 0.0,
             "messages_per_step_min": int(counts.min()) if counts.size else 0,
             "world_decode_errors": self.decode_errors, "world_overruns": self.overruns,
+            "world_fanout_max_ms": 1000.0 * self.fanout_max_s, "world_fanout_slow_steps": list(self.fanout_slow),
             "world_stalls": self.stalls, "exit_reason": self.exit_reason,
         }
 
@@ -240,7 +243,11 @@ class WorldProcess:
     def run(self, session) -> int:
         keys = self.keys
         self.session = session
-        subs = [session.declare_subscriber(keys.all_msgs, on_network_thread(self._on_msg)),
+        # the AV messages are decoded on a Python thread of their own, not on Zenoh's receiving thread as in
+        # the agents: measured (highway-32 realtime, 1200 steps), the receiving thread's decoding then
+        # competes with the tick fan-out less (fan-outs over dt/4: 7 and 12 per run vs 9, 13, 16; misses 0, 0
+        # vs 0, 17, 27)
+        subs = [session.declare_subscriber(keys.all_msgs, self._on_msg),
                 session.declare_subscriber(keys.all_finals, self._on_final),
                 session.declare_subscriber(keys.all_ctl, self._on_ctl)]
         sensor_pubs = {a: session.declare_publisher(keys.sensor(a)) for a in self.ids}
@@ -336,8 +343,13 @@ class WorldProcess:
             sensors = self._encode_sensors(k, readings, now, self.faults.timeline.seq)
         self.truth[k] = x
         truth_pub.put(truth)
+        t0 = time.monotonic()
         for a, pub in sensor_pubs.items():
             pub.put(sensors[a])
+        took = time.monotonic() - t0  # an AV ticked late waits for nobody, but its neighbours wait for it
+        self.fanout_max_s = max(self.fanout_max_s, took)
+        if self.mode == "realtime" and took > 0.25 * self.scenario.dt and len(self.fanout_slow) < 1000:
+            self.fanout_slow.append(k)
         with self.cond:
             self.k = k
 

@@ -209,6 +209,10 @@ def test_status_command_queries_every_live_agent():
     lines = table.stdout.splitlines()
     assert lines[0].split()[:3] == ["av", "step", "steps"] and [ln.split()[0] for ln in lines[1:5]] == ["a", "b", "c", "d"]
     assert res.summary["mode"] == "realtime" and res.summary["steps"] == 400
+    # the world times each tick's fan-out; slow ones are listed by step (a cause of misses to rule out)
+    assert 0 < res.summary["world_fanout_max_ms"] < 60_000
+    assert all(1 <= k <= 400 for k in res.summary["world_fanout_slow_steps"])
+    assert (res.summary["world_fanout_max_ms"] > 250 * res.summary["dt"]) >= bool(res.summary["world_fanout_slow_steps"])
 
 
 def test_status_of_an_unknown_run_fails_cleanly():
