@@ -243,10 +243,10 @@ class WorldProcess:
     def run(self, session) -> int:
         keys = self.keys
         self.session = session
-        # the AV messages are decoded on a Python thread of their own, not on Zenoh's receiving thread as in
-        # the agents: measured (highway-32 realtime, 1200 steps), the receiving thread's decoding then
-        # competes with the tick fan-out less (fan-outs over dt/4: 7 and 12 per run vs 9, 13, 16; misses 0, 0
-        # vs 0, 17, 27)
+        # the AV messages keep a Python thread of their own (the agents' data runs on Zenoh's receiving
+        # thread, session.on_network_thread): decoded on the world's receiving thread they competed with
+        # the tick fan-out — highway-32 realtime, 1200 steps: fan-outs over dt/4 9, 13, 16 per run and
+        # misses 0, 17, 27, against 7, 12 and 0, 0 as it is
         subs = [session.declare_subscriber(keys.all_msgs, self._on_msg),
                 session.declare_subscriber(keys.all_finals, self._on_final),
                 session.declare_subscriber(keys.all_ctl, self._on_ctl)]
