@@ -243,10 +243,10 @@ class WorldProcess:
     def run(self, session) -> int:
         keys = self.keys
         self.session = session
-        # the AV messages keep a Python thread of their own (the agents' data runs on Zenoh's receiving
-        # thread, session.on_network_thread): decoded on the world's receiving thread they competed with
-        # the tick fan-out — highway-32 realtime, 1200 steps: fan-outs over dt/4 9, 13, 16 per run and
-        # misses 0, 17, 27, against 7, 12 and 0, 0 as it is
+        # the AV messages keep the default Python thread of their own (unlike the agents' data, see
+        # session.on_network_thread): on the world's receiving thread their decoding would share the GIL with
+        # the tick fan-out, and measured either way (highway-32 realtime, 1200 steps) the misses are
+        # dominated by bursts whose cause is not here — 0, 17, 27 runs with it, 0, 0, 459, 1, 207 without
         subs = [session.declare_subscriber(keys.all_msgs, self._on_msg),
                 session.declare_subscriber(keys.all_finals, self._on_final),
                 session.declare_subscriber(keys.all_ctl, self._on_ctl)]
