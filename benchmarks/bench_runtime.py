@@ -7,10 +7,10 @@
 *Lockstep*: ``run_scenario(mode="lockstep")`` of the 4-, 16- and 32-AV scenarios, next to a *bare
 round* measured in the same invocation: the same processes (a hub, a world, one per AV) on the same
 loopback mesh, the same subscriptions (each AV to its in-neighbours and its sensor key, the world to
-every AV message; the AVs' data callbacks on Zenoh's receiving thread, as the runtime's), the same message sizes (those the codec produces for that scenario) and the same
-clock (the world publishes step k+1 once every AV published step k; an AV publishes on its sensor
-tick and waits for its in-neighbours) — but no codec, no observer math, no bookkeeping.  Its
-steps/s is the transport's own limit for this protocol; the ratio runtime/bare is the target
+every AV message; the AVs' data callbacks on Zenoh's receiving thread, as the runtime's), the same
+message sizes (those the codec produces for that scenario) and the same clock (the world publishes
+step k+1 once every AV published step k; an AV publishes on its sensor tick and waits for its
+in-neighbours) — but no codec, no observer math, no bookkeeping.  Its steps/s is the transport's own limit for this protocol; the ratio runtime/bare is the target
 (≥ 0.7).  Runs alternate bare/runtime ``--reps`` times and the best of each is kept (the machine is
 shared; the best is the least disturbed).
 

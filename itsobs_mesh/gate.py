@@ -57,11 +57,11 @@ class NeighbourGate:
         step k ``me`` holds (its own and its neighbours', keyed by sensing AV).  Neighbour j is judged
         by every source but its own.  Returns the estimates and who was flagged."""
         own = estimates.get(me)
-        sources = [(l, q) for l, q in meas.items() if q.C.shape[0]]
+        sources = _sources(meas)
         if own is None or not sources:
             return dict(estimates), []
         N, m = self.N, self.m
-        js = tuple(estimates)
+        js = tuple(sorted(estimates))
         CAT, G, noise, sensed, judged, me_row = self._stacked(A, me, js, sources)
         X = np.array([estimates[j] for j in js])
         y_all = np.concatenate([q.y for _, q in sources])
@@ -77,10 +77,10 @@ class NeighbourGate:
         if not wild.any():  # the common case: nobody is flagged
             return out, flagged
         wild = wild.reshape(len(js), -1, N).any(axis=1)
-        for r in np.flatnonzero(wild.any(axis=1)):
-            j = js[r]
+        for row in np.flatnonzero(wild.any(axis=1)):
+            j = js[row]
             xb = out[j].reshape(N, m).copy()
-            xb[wild[r]] = own.reshape(N, m)[wild[r]]
+            xb[wild[row]] = own.reshape(N, m)[wild[row]]
             out[j] = xb.reshape(-1)
             flagged.append(j)
             self.flagged[j] = self.flagged.get(j, 0) + 1
@@ -88,11 +88,11 @@ class NeighbourGate:
 
     def prepare(self, A: np.ndarray, me: int, estimates: Mapping[int, np.ndarray],
                 meas: Mapping[int, Measurement]) -> None:
-        """Build the cached structure ``filter`` will use for these heard AVs and sensors (same order),
-        without judging anyone or touching the scales."""
-        sources = [(l, q) for l, q in meas.items() if q.C.shape[0]]
+        """Build the cached structure ``filter`` will use for these heard AVs and sensors, without judging
+        anyone or touching the scales."""
+        sources = _sources(meas)
         if me in estimates and sources:
-            self._stacked(A, me, tuple(estimates), sources)
+            self._stacked(A, me, tuple(sorted(estimates)), sources)
 
     def _scales(self, key: tuple, own2: np.ndarray) -> np.ndarray:
         """The scales s_lh of the current sources as one vector (kept as such while the sources stay the
@@ -136,3 +136,9 @@ class NeighbourGate:
             self._cache.clear()
         self._cache[key] = (A, [(q.C, q.R) for _, q in sources], stacked)
         return stacked
+
+
+def _sources(meas: Mapping[int, Measurement]) -> list[tuple[int, Measurement]]:
+    """The readings that measure something, by sensing AV: sorted, so the cached structure of a step does
+    not depend on the order its caller gathered them in."""
+    return sorted(((l, q) for l, q in meas.items() if q.C.shape[0]), key=lambda lq: lq[0])

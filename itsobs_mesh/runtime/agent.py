@@ -136,6 +136,12 @@ class Counters:
     miss_first: int | None = None  # the first and last step with a deadline miss (when they happen: start-up, a fault)
     miss_last: int | None = None
 
+    def note_misses(self, first: int, last: int) -> None:
+        """Steps first..last had deadline misses."""
+        if self.miss_first is None:
+            self.miss_first = first
+        self.miss_last = last
+
 
 @dataclass
 class _Inbox:
@@ -393,7 +399,7 @@ class Agent:
             if av == self.me or av in self.in_nbrs:
                 cache.put(av, codec.pack_array(C), codec.pack_array(R), C, R)
         dim = self.dim
-        # the nominal step, built as _loop builds it: own estimate first, then the neighbours in order
+        # the nominal step: every in-neighbour heard, every sensing one's measurement used
         estimates: dict[int, np.ndarray] = {self.i: np.zeros(dim)}
         meas: dict[int, Measurement] = {}
         if self.me in sensors:
@@ -485,8 +491,7 @@ class Agent:
                 with self._lock:
                     self.counters.deadline_misses += skipped * len(self.in_nbrs)
                     if self.in_nbrs:
-                        self.counters.miss_first = step if self.counters.miss_first is None else self.counters.miss_first
-                        self.counters.miss_last = nxt - 1
+                        self.counters.note_misses(step, nxt - 1)
                     self.counters.rejoins += rejoin
                 if rejoin:  # cut off: our estimate is that many steps old, our neighbours' are current
                     self.fresh = True
@@ -586,9 +591,7 @@ class Agent:
                 self.counters.skipped_gone += n_gone
                 self.counters.not_delivered += n_undelivered
                 if missed:
-                    if self.counters.miss_first is None:
-                        self.counters.miss_first = step
-                    self.counters.miss_last = step
+                    self.counters.note_misses(step, step)
                 if realtime:
                     self.counters.deadline_misses += len(missed)
                 elif missed:

@@ -80,3 +80,23 @@ def test_gate_unit_behaviour():
     out, flagged = g2.filter(A, 0, {0: own, 2: own + np.array([10.0, 0.0])}, {2: lie})
     assert flagged == []  # no independent reading: passes (documented limit)
     assert g.flagged[2] >= 190
+
+
+def test_the_gates_structure_does_not_depend_on_the_order_of_its_inputs(load):
+    """Agent.prepare builds the gate's cache in its own order; the step loop must hit it whatever order
+    it gathered the estimates and readings in."""
+    from itsobs_mesh.design import simple_design
+    from itsobs_mesh.world import sensor_models
+
+    s = load("paper-fig1")
+    p = simple_design(s).params(s)
+    sens = sensor_models(s)
+    rng = np.random.default_rng(4)
+    est = {j: rng.normal(size=p.dim) for j in (2, 0, 1, 3)}
+    meas = {j: Measurement(rng.normal(size=sens[s.av_ids[j]].C.shape[0]), sens[s.av_ids[j]].C, sens[s.av_ids[j]].R)
+            for j in (3, 0, 1)}
+    g = NeighbourGate(p.N, p.m)
+    g.prepare(p.A, 2, dict(sorted(est.items())), dict(sorted(meas.items())))
+    entry = dict(g._cache)
+    g.filter(p.A, 2, est, meas)
+    assert g._cache.keys() == entry.keys() and all(g._cache[k] is entry[k] for k in entry)
