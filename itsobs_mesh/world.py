@@ -25,7 +25,12 @@ class SensorModel:
     R: np.ndarray = field(init=False, repr=False)  # diag(σ²), built once: every reading shares it
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "R", np.diag(self.sigma**2))
+        # read-only: every reading shares them, and an encoder may pack them once (codec._pack_constant)
+        C, R = np.array(self.C, dtype=float), np.diag(np.asarray(self.sigma, dtype=float) ** 2)
+        C.setflags(write=False)
+        R.setflags(write=False)
+        object.__setattr__(self, "C", C)
+        object.__setattr__(self, "R", R)
 
 
 def sensor_models(scenario: Scenario) -> dict[str, SensorModel]:

@@ -395,6 +395,8 @@ class Agent:
         Changes no state the run uses (estimates, gate scales and counts stay as they are)."""
         sensors = self.setup.sensors
         for av, (C, R) in sensors.items():
+            C.setflags(write=False)  # constants (the encoder packs the AV's own once: codec._pack_constant)
+            R.setflags(write=False)
             cache = self._own_matrices if av == self.me else self._matrices
             if av == self.me or av in self.in_nbrs:
                 cache.put(av, codec.pack_array(C), codec.pack_array(R), C, R)

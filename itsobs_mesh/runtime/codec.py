@@ -90,6 +90,34 @@ def pack_array(a: np.ndarray) -> dict:
     return {"d": "<f8", "s": list(a.shape), "b": a.tobytes()}
 
 
+_PACKED: dict[int, tuple[np.ndarray, dict]] = {}  # id -> (read-only array, its record)
+
+
+def _immutable(a: object) -> bool:
+    """Not writeable, and neither is anything it views (down to its own memory or a bytes object)."""
+    while isinstance(a, np.ndarray):
+        if a.flags.writeable:
+            return False
+        a = a.base
+    return a is None or isinstance(a, bytes)
+
+
+def _pack_constant(a: np.ndarray) -> dict:
+    """``pack_array`` of an array that cannot change (not writeable, e.g. a sensor's C and R, or what a
+    decoder returned), remembered by identity: every step's message carries the same C and R, and
+    re-packing them cost the world and each AV a few array copies per step.  A writeable array is
+    packed afresh every time (it could have changed since)."""
+    hit = _PACKED.get(id(a))
+    if hit is not None and hit[0] is a:
+        return hit[1]
+    rec = pack_array(a)
+    if _immutable(a):
+        if len(_PACKED) >= 256:
+            _PACKED.clear()
+        _PACKED[id(a)] = (a, rec)  # the reference keeps the id from being reused while cached
+    return rec
+
+
 def _unpack_array(obj: Any, what: str, shape: tuple[int | None, ...]) -> np.ndarray:
     """Decode one array and check its shape (None = any length on that axis) and finiteness."""
     # the common case first, with the fewest Python operations (every AV decodes every neighbour's
@@ -124,7 +152,7 @@ def _unpack_array(obj: Any, what: str, shape: tuple[int | None, ...]) -> np.ndar
 def _pack_measurement(m: Measurement | None) -> dict | None:
     if m is None:
         return None
-    return {"y": pack_array(m.y), "C": pack_array(m.C), "R": pack_array(m.R)}
+    return {"y": pack_array(m.y), "C": _pack_constant(m.C), "R": _pack_constant(m.R)}
 
 
 class MatrixCache:
@@ -175,7 +203,33 @@ def _pack(tag: str, body: dict) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
-def _unpack(payload: bytes, tag: str, fields: set[str]) -> dict:
+def _unpack(payload: bytes, tag: str, fields: frozenset[str]) -> dict:
+    """The checked envelope of a message: a msgpack map of this schema version and type with exactly
+    ``fields`` (besides ``v`` and ``t``)."""
+    if type(payload) is bytes and len(payload) <= MAX_PAYLOAD:  # the common case in the fewest operations
+        try:
+            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+        except Exception:
+            obj = None
+        if type(obj) is dict and obj.get("v") == SCHEMA_VERSION and obj.get("t") == tag \
+                and obj.keys() == _with_envelope(fields):
+            return obj
+    return _unpack_strictly(payload, tag, fields)
+
+
+_ENVELOPE = frozenset({"v", "t"})
+_KEYS: dict[frozenset, frozenset] = {}
+
+
+def _with_envelope(fields: frozenset[str]) -> frozenset[str]:
+    keys = _KEYS.get(fields)
+    if keys is None:
+        keys = _KEYS[fields] = fields | _ENVELOPE
+    return keys
+
+
+def _unpack_strictly(payload: bytes, tag: str, fields: frozenset[str]) -> dict:
+    """``_unpack`` step by step, with the reason of the first failure."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise CodecError(f"payload is {type(payload).__name__}, not bytes")
     if len(payload) > MAX_PAYLOAD:
@@ -256,9 +310,12 @@ def encode_sensor(r: SensorReading) -> bytes:
                             "at": float(r.tick_at), "dl": float(r.deadline_ms), "fs": int(r.fault_seq)})
 
 
+_SENSOR_FIELDS = frozenset({"k", "av", "n", "m", "at", "dl", "fs"})
+
+
 def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = None,
                   cache: MatrixCache | None = None) -> SensorReading:
-    o = _unpack(payload, "sensor", {"k", "av", "n", "m", "at", "dl", "fs"})
+    o = _unpack(payload, "sensor", _SENSOR_FIELDS)
     who = _str(o, "av")
     if av is not None and who != av:
         raise CodecError(f"sensor reading for AV {who!r} arrived on the key of AV {av!r}")
@@ -280,7 +337,7 @@ def encode_truth(t: Truth) -> bytes:
 
 
 def decode_truth(payload: bytes, *, dim: int | None = None) -> Truth:
-    o = _unpack(payload, "truth", {"k", "x"})
+    o = _unpack(payload, "truth", frozenset({"k", "x"}))
     return Truth(_int(o, "k", 0), _unpack_array(o["x"], "truth", (dim,)))
 
 
@@ -293,7 +350,7 @@ def encode_progress(p: Progress) -> bytes:
 
 
 def decode_progress(payload: bytes) -> Progress:
-    o = _unpack(payload, "progress", {"k", "n", "live", "mse", "done"})
+    o = _unpack(payload, "progress", frozenset({"k", "n", "live", "mse", "done"}))
     live = o["live"]
     if not isinstance(live, list) or not all(isinstance(a, str) for a in live):
         raise CodecError("live: expected a list of AV ids")
@@ -313,7 +370,7 @@ def encode_control(c: Control) -> bytes:
 
 
 def decode_control(payload: bytes) -> Control:
-    o = _unpack(payload, "ctl", {"cmd", "args"})
+    o = _unpack(payload, "ctl", frozenset({"cmd", "args"}))
     if not isinstance(o["args"], dict):
         raise CodecError("args: expected a map")
     return Control(_str(o, "cmd"), o["args"])

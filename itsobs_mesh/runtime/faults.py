@@ -114,6 +114,8 @@ class ArcFaults:
 
     def delivered(self, arc: Arc, step: int, seed: int, deadline_ms: float) -> bool:
         """``FaultState.delivered`` (same rule, same hash), and a restarted sender's first step is skipped."""
+        if not (self.down or self.partitions or self.silent or self.loss or self.delay_ms or self.fresh):
+            return 0.0 < deadline_ms  # no fault at all (every AV asks this of every neighbour every step)
         if self.arc_blocked(arc) or arc[0] in self.silent or (arc[0], step) in self.fresh:
             return False
         p = self.loss_of(arc)

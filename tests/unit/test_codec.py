@@ -195,3 +195,43 @@ def test_matrix_cache_reuses_identical_matrices_and_revalidates_changed_ones():
     other = meas(seed=3)
     c = codec.decode_av_message(codec.encode_av_message(av_msg(measurement=other)), sender="a", dim=DIM, cache=cache)
     assert np.array_equal(c.measurement.C, other.C)
+
+
+def test_constant_matrices_are_packed_once_and_writeable_ones_every_time():
+    m = meas()
+    C, R = m.C.copy(), m.R.copy()
+    C.setflags(write=False)
+    R.setflags(write=False)
+    frozen = av_msg(measurement=Measurement(m.y, C, R))
+    first = codec.encode_av_message(frozen)
+    assert codec._pack_constant(C) is codec._pack_constant(C)  # remembered by identity
+    assert codec.encode_av_message(frozen) == first
+    # a writeable C may change between two messages: the second carries the new values
+    live = m.C.copy()
+    msg = av_msg(measurement=Measurement(m.y, live, m.R))
+    before = codec.decode_av_message(codec.encode_av_message(msg), sender="a", dim=DIM).measurement.C.copy()
+    live[0, 0] += 1.0
+    after = codec.decode_av_message(codec.encode_av_message(msg), sender="a", dim=DIM).measurement.C
+    assert after[0, 0] == before[0, 0] + 1.0
+    # a read-only view of a writeable array is not constant either
+    base = m.C.copy()
+    view = base[:]
+    view.setflags(write=False)
+    assert not codec._immutable(view)
+    rec = codec._pack_constant(view)
+    base[0, 0] += 2.0
+    assert codec._pack_constant(view) is not rec
+    # what a decoder returns (a view of the payload's bytes) is constant
+    dec = codec.decode_av_message(first, sender="a", dim=DIM).measurement.C
+    assert codec._immutable(dec)
+
+
+def test_finiteness_check_catches_nan_and_inf_among_large_finite_values():
+    big = np.full(DIM, 1e307)  # the sum overflows: the exact check decides
+    assert np.array_equal(codec.decode_av_message(codec.encode_av_message(av_msg(estimate=big)), sender="a",
+                                                  dim=DIM).estimate, big)
+    for bad in (np.inf, -np.inf, np.nan):
+        x = big.copy()
+        x[3] = bad
+        with pytest.raises(CodecError, match="NaN or Inf"):
+            codec.decode_av_message(codec.encode_av_message(av_msg(estimate=x)), sender="a", dim=DIM)

@@ -97,3 +97,17 @@ def test_renormalise_and_surviving_weights(load):
     assert Wc[0, 1] == 0 and Wc[0].sum() == pytest.approx(1)
     keep = np.array([[True, False], [True, True]])
     np.testing.assert_allclose(renormalise(np.array([[0.5, 0.5], [0.2, 0.8]]), keep), [[1, 0], [0.2, 0.8]])
+
+
+def test_sensor_matrices_are_read_only_and_shared_by_every_reading(load):
+    from itsobs_mesh.world import World
+
+    s = load("paper-fig1")
+    w = World(s, 0)
+    _, _, r1 = w.step()
+    _, _, r2 = w.step()
+    for av, sm in w.sensors.items():
+        assert not sm.C.flags.writeable and not sm.R.flags.writeable
+        assert r1[av].C is r2[av].C is sm.C and r1[av].R is sm.R
+        with pytest.raises(ValueError):
+            sm.C[0, 0] = 5.0
