@@ -48,7 +48,7 @@ def _bare_agent(a) -> int:
     import zenoh
 
     from itsobs_mesh.runtime.keys import Keys
-    from itsobs_mesh.runtime.session import Liveliness, make_config, on_network_thread
+    from itsobs_mesh.runtime.session import Liveliness, make_config, on_network_thread, use_client_threads
 
     zenoh.init_log_from_env_or("error")
     keys = Keys(a.run)
@@ -79,7 +79,9 @@ def _bare_agent(a) -> int:
         with cond:
             cond.notify_all()
 
-    with zenoh.open(make_config(a.listen, a.connect, a.zenoh_config)) as s:
+    conf = make_config(a.listen, a.connect, a.zenoh_config)
+    use_client_threads(conf)  # as the runtime's processes
+    with zenoh.open(conf) as s:
         subs = [s.declare_subscriber(keys.sensor(a.id), on_network_thread(on_sensor)),
                 s.declare_subscriber(keys.all_ctl, on_ctl)]
         subs += [s.declare_subscriber(keys.msg(j), on_network_thread(on_msg)) for j in ins]
@@ -116,7 +118,7 @@ def _bare_world(a) -> int:
     import zenoh
 
     from itsobs_mesh.runtime.keys import Keys
-    from itsobs_mesh.runtime.session import Liveliness, make_config
+    from itsobs_mesh.runtime.session import Liveliness, make_config, use_client_threads
 
     zenoh.init_log_from_env_or("error")
     keys = Keys(a.run)
@@ -131,7 +133,9 @@ def _bare_world(a) -> int:
             count[k] = count.get(k, 0) + 1
             cond.notify_all()
 
-    with zenoh.open(make_config(a.listen, a.connect, a.zenoh_config)) as s:
+    conf = make_config(a.listen, a.connect, a.zenoh_config)
+    use_client_threads(conf)  # as the runtime's processes
+    with zenoh.open(conf) as s:
         sub = s.declare_subscriber(keys.all_msgs, on_msg)  # as the runtime's world
         pubs = {av: s.declare_publisher(keys.sensor(av)) for av in ids}
         truth = s.declare_publisher(keys.truth)

@@ -3,8 +3,9 @@
 Owns: the default loopback configuration of runtime processes (peer mode, an explicit listen
 endpoint on 127.0.0.1, explicit connect endpoints, multicast scouting off, a 1 s link lease so a
 paused peer is noticed in about a second — DESIGN.md §6), how ``--zenoh-config FILE`` and
-``--connect``/``--listen`` override it, and :class:`Liveliness`, a thread-safe view of which
-tokens of a run are present.
+``--connect``/``--listen`` override it, the size of Zenoh's thread pools in a client process
+(:func:`use_client_threads`), and :class:`Liveliness`, a thread-safe view of which tokens of a run
+are present.
 
 The launcher (see ``launcher.py``) picks the topology: by default its own session is a router and
 every other process a client of it; ``--topology mesh`` makes every process a peer with its own
@@ -15,6 +16,7 @@ defaults as a whole; ``--connect``/``--listen`` given on the command line then r
 from __future__ import annotations
 
 import json
+import os
 import socket
 import threading
 import time
@@ -28,6 +30,28 @@ from itsobs_mesh.runtime.keys import Keys
 
 LEASE_MS = 1000
 KEEP_ALIVE = 4
+
+# Zenoh's thread pools (its ZENOH_RUNTIME variable, RON syntax) in a process whose only link is to a
+# router: every Zenoh task on one worker thread instead of four (two receiving, one sending, one
+# accepting).  Measured (highway-32 realtime, 1200 steps, alternating runs on this 2-core machine):
+# deadline misses 0 and 0 against 1299, 0, 3856 and 1421 otherwise (Zenoh's default, or one receiving
+# worker), the world's longest tick fan-out 7-12 ms against 18-37 ms, the agents' CPU 16 % lower.
+# Not for routers and peers: a link that dies without a reset (a cut host, a paused peer) can block a
+# receiving thread in close() for the socket's linger time, which would stall everything else on that
+# one thread (see router.ROUTER_RX_THREADS).
+CLIENT_ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app))"
+
+
+def use_client_threads(conf: zenoh.Config) -> None:
+    """Before a runtime process (agent, world, recorder) opens its only session: if ``conf`` makes it a
+    client, set ``ZENOH_RUNTIME`` to :data:`CLIENT_ZENOH_RUNTIME` (a value already set is kept).
+    Zenoh reads the variable once per process, when it starts its runtime."""
+    try:
+        mode = json.loads(conf.get_json("mode"))
+    except Exception:  # no mode set: Zenoh's default (peer)
+        return
+    if mode == "client":
+        os.environ.setdefault("ZENOH_RUNTIME", CLIENT_ZENOH_RUNTIME)
 
 
 class SessionConfigError(ValueError):

@@ -47,8 +47,27 @@ def _assert_same_estimates(res, sim):
 @pytest.mark.parametrize("topology", ["router", "mesh"])
 def test_lockstep_run_matches_simulate(reference, topology):
     design, sim = reference
-    res = run_scenario(FIG1, steps=STEPS, design=design, join_timeout=60, run_timeout=120, topology=topology)
+    pools = {}
+
+    def ready(info):  # the Zenoh thread pools of each child (session.use_client_threads)
+        for name, pid in info["pids"].items():
+            tasks = Path(f"/proc/{pid}/task")
+            pools[name] = set()
+            for t in os.listdir(tasks):
+                try:
+                    pools[name].add((tasks / t / "comm").read_text().strip().split("-")[0])
+                except OSError:  # a thread that just ended
+                    pass
+
+    res = run_scenario(FIG1, steps=STEPS, design=design, join_timeout=60, run_timeout=120, topology=topology,
+                       on_ready=ready)
     _assert_same_estimates(res, sim)
+    assert sorted(pools) == ["av-a", "av-b", "av-c", "av-d", "world"]
+    if "ZENOH_RUNTIME" not in os.environ:
+        # clients of the launcher's router run every Zenoh task on its application pool; peers keep
+        # Zenoh's own receiving, sending and accepting pools
+        for name, pool in pools.items():
+            assert ("rx" in pool and "tx" in pool) == (topology == "mesh") and "app" in pool, (name, pool)
     s = res.summary
     assert s["steps"] == STEPS and s["mode"] == "lockstep" and s["completed"]
     assert s["messages_per_step"] == 4.0 and s["messages_per_step_min"] == 4  # one message per AV per step
