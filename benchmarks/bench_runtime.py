@@ -48,7 +48,7 @@ def _bare_agent(a) -> int:
     import zenoh
 
     from itsobs_mesh.runtime.keys import Keys
-    from itsobs_mesh.runtime.session import Liveliness, make_config, on_network_thread, use_client_threads
+    from itsobs_mesh.runtime.session import Liveliness, make_config, on_network_thread, open_session
 
     zenoh.init_log_from_env_or("error")
     keys = Keys(a.run)
@@ -79,9 +79,7 @@ def _bare_agent(a) -> int:
         with cond:
             cond.notify_all()
 
-    conf = make_config(a.listen, a.connect, a.zenoh_config)
-    use_client_threads(conf)  # as the runtime's processes
-    with zenoh.open(conf) as s:
+    with open_session(make_config(a.listen, a.connect, a.zenoh_config)) as s:  # Zenoh's pools as the runtime's
         subs = [s.declare_subscriber(keys.sensor(a.id), on_network_thread(on_sensor)),
                 s.declare_subscriber(keys.all_ctl, on_ctl)]
         subs += [s.declare_subscriber(keys.msg(j), on_network_thread(on_msg)) for j in ins]
@@ -118,7 +116,7 @@ def _bare_world(a) -> int:
     import zenoh
 
     from itsobs_mesh.runtime.keys import Keys
-    from itsobs_mesh.runtime.session import Liveliness, make_config, use_client_threads
+    from itsobs_mesh.runtime.session import Liveliness, make_config, open_session
 
     zenoh.init_log_from_env_or("error")
     keys = Keys(a.run)
@@ -133,9 +131,7 @@ def _bare_world(a) -> int:
             count[k] = count.get(k, 0) + 1
             cond.notify_all()
 
-    conf = make_config(a.listen, a.connect, a.zenoh_config)
-    use_client_threads(conf)  # as the runtime's processes
-    with zenoh.open(conf) as s:
+    with open_session(make_config(a.listen, a.connect, a.zenoh_config)) as s:  # Zenoh's pools as the runtime's
         sub = s.declare_subscriber(keys.all_msgs, on_msg)  # as the runtime's world
         pubs = {av: s.declare_publisher(keys.sensor(av)) for av in ids}
         truth = s.declare_publisher(keys.truth)
@@ -212,7 +208,7 @@ def bare_round(path: Path, steps: int, topology: str = "router") -> dict:
     from itsobs_mesh.design import simple_design
     from itsobs_mesh.runtime.keys import Keys, new_run_id
     from itsobs_mesh.runtime.launcher import _Children
-    from itsobs_mesh.runtime.session import default_config, free_ports, make_config
+    from itsobs_mesh.runtime.session import default_config, free_ports, make_config, open_session
     from itsobs_mesh.scenario import load_scenario
     import tempfile
 
@@ -241,7 +237,7 @@ def bare_round(path: Path, steps: int, topology: str = "router") -> dict:
         return out
 
     zenoh.init_log_from_env_or("error")
-    with zenoh.open(make_config([ep[0]], [], mode="router" if topology == "router" else "peer")):
+    with open_session(make_config([ep[0]], [], mode="router" if topology == "router" else "peer")):
         try:
             world = children.spawn("world", [*me, "--bare-role", "world", "--run", run, "--sizes", json.dumps(sensor),
                                              "--truth-size", str(truth), "--steps", str(steps), *net(1)])

@@ -60,7 +60,7 @@ from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime import faults as rfaults
 from itsobs_mesh.runtime.keys import Keys, check_id
 from itsobs_mesh.runtime.session import (Liveliness, SessionConfigError, make_config, on_network_thread, open_session,
-                                         put_reliably, use_client_threads)
+                                         put_reliably)
 
 if TYPE_CHECKING:  # imported lazily: an agent started by the launcher never loads scipy/networkx
     from itsobs_mesh.faults import FaultState
@@ -687,7 +687,6 @@ def run_agent(args: argparse.Namespace) -> int:
             notify()
 
     threading.Thread(target=join_watchdog, daemon=True).start()
-    use_client_threads(conf)
     try:
         session = open_session(conf)
     except SessionConfigError as exc:

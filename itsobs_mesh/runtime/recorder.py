@@ -471,7 +471,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import zenoh
 
     from itsobs_mesh.runtime.agent import install_signal_handlers, setup_logging
-    from itsobs_mesh.runtime.session import SessionConfigError, make_config, open_session, use_client_threads
+    from itsobs_mesh.runtime.session import SessionConfigError, make_config, open_session
 
     args = build_parser().parse_args(argv)
     setup_logging()
@@ -487,7 +487,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"itsobs-mesh recorder: error: {exc}", file=sys.stderr)
         return 2
     install_signal_handlers(proc.stop)
-    use_client_threads(conf)
     try:
         session = open_session(conf)
     except SessionConfigError as exc:

@@ -3,8 +3,8 @@
 Owns: the default loopback configuration of runtime processes (peer mode, an explicit listen
 endpoint on 127.0.0.1, explicit connect endpoints, multicast scouting off, a 1 s link lease so a
 paused peer is noticed in about a second — DESIGN.md §6), how ``--zenoh-config FILE`` and
-``--connect``/``--listen`` override it, the size of Zenoh's thread pools in a client process
-(:func:`use_client_threads`), and :class:`Liveliness`, a thread-safe view of which tokens of a run
+``--connect``/``--listen`` override it, the size of Zenoh's thread pools by the session's mode
+(:func:`zenoh_runtime_for`), and :class:`Liveliness`, a thread-safe view of which tokens of a run
 are present.
 
 The launcher (see ``launcher.py``) picks the topology: by default its own session is a router and
@@ -31,27 +31,28 @@ from itsobs_mesh.runtime.keys import Keys
 LEASE_MS = 1000
 KEEP_ALIVE = 4
 
-# Zenoh's thread pools (its ZENOH_RUNTIME variable, RON syntax) in a process whose only link is to a
-# router: every Zenoh task on one worker thread instead of four (two receiving, one sending, one
-# accepting).  Measured (highway-32 realtime, 1200 steps, alternating runs on this 2-core machine):
-# deadline misses 0 and 0 against 1299, 0, 3856 and 1421 otherwise (Zenoh's default, or one receiving
-# worker), the world's longest tick fan-out 7-12 ms against 18-37 ms, the agents' CPU 16 % lower.
-# Not for routers and peers: a link that dies without a reset (a cut host, a paused peer) can block a
-# receiving thread in close() for the socket's linger time, which would stall everything else on that
-# one thread (see router.ROUTER_RX_THREADS).
+# Zenoh's thread pools (its ZENOH_RUNTIME variable, RON syntax), chosen by the session's mode; Zenoh's
+# defaults are two receiving workers, one sending, one accepting.  Measured on highway-32 realtime (1200
+# steps, alternating runs on this 2-core machine):
+# * a client (agents, world, recorder: one link, to the router) runs every Zenoh task on one worker:
+#   misses 0 and 0 (with the router below) against 1299 and 0 with Zenoh's defaults everywhere;
+# * a router keeps its two receiving workers and runs its sending and accepting tasks on them: misses
+#   0 and 57 against 3499 and 5400 (clients as above), the world's longest tick fan-out 8-12 ms
+#   against 23-34 ms, every process's CPU 7-15 % lower.  Not one worker for a router: a link that dies
+#   without a reset can block a receiving thread in close() for the socket's linger time (see
+#   router.ROUTER_RX_THREADS); with one worker that would stall every link.
+# Peers (--topology mesh) keep Zenoh's defaults (not measured).
 CLIENT_ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app))"
+ROUTER_ZENOH_RUNTIME = "(tx: (handover: rx), acc: (handover: rx))"
 
 
-def use_client_threads(conf: zenoh.Config) -> None:
-    """Before a runtime process (agent, world, recorder) opens its only session: if ``conf`` makes it a
-    client, set ``ZENOH_RUNTIME`` to :data:`CLIENT_ZENOH_RUNTIME` (a value already set is kept).
-    Zenoh reads the variable once per process, when it starts its runtime."""
+def zenoh_runtime_for(conf: zenoh.Config) -> str | None:
+    """The ``ZENOH_RUNTIME`` :func:`open_session` uses for a session of this config (None: Zenoh's own)."""
     try:
         mode = json.loads(conf.get_json("mode"))
     except Exception:  # no mode set: Zenoh's default (peer)
-        return
-    if mode == "client":
-        os.environ.setdefault("ZENOH_RUNTIME", CLIENT_ZENOH_RUNTIME)
+        return None
+    return {"client": CLIENT_ZENOH_RUNTIME, "router": ROUTER_ZENOH_RUNTIME}.get(mode)
 
 
 class SessionConfigError(ValueError):
@@ -221,9 +222,20 @@ def put_reliably(session: zenoh.Session, key: str, payload: bytes) -> None:
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:
-    """Open a session, turning Zenoh's error (e.g. a port already in use) into SessionConfigError."""
+    """Open a session, turning Zenoh's error (e.g. a port already in use) into SessionConfigError.
+
+    Zenoh sizes its thread pools once per process, from ``ZENOH_RUNTIME`` as it is when it starts (at the
+    first session): unless the variable is set, it is set to :func:`zenoh_runtime_for` ``conf`` for that
+    moment only, so that this process's first session picks it and no child process inherits it."""
+    preset = os.environ.get("ZENOH_RUNTIME")
+    wanted = zenoh_runtime_for(conf) if preset is None else None
+    if wanted is not None:
+        os.environ["ZENOH_RUNTIME"] = wanted
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         eps = conf.get_json("listen/endpoints")
         raise SessionConfigError(f"cannot open a Zenoh session (listen {eps}): {exc}") from None
+    finally:
+        if wanted is not None:
+            os.environ.pop("ZENOH_RUNTIME", None)

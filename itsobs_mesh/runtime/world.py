@@ -46,7 +46,7 @@ from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime import faults as rfaults
 from itsobs_mesh.runtime.agent import OWNER_GRACE_S, install_signal_handlers, quiet_gc, setup_logging
 from itsobs_mesh.runtime.keys import Keys
-from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session, use_client_threads
+from itsobs_mesh.runtime.session import Liveliness, SessionConfigError, make_config, open_session
 
 log = logging.getLogger("itsobs_mesh.world")
 
@@ -463,7 +463,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"itsobs-mesh world: error: {exc}", file=sys.stderr)
         return 2
     install_signal_handlers(wp.stop)
-    use_client_threads(conf)
     try:
         session = open_session(conf)
     except SessionConfigError as exc:

@@ -49,7 +49,7 @@ def test_lockstep_run_matches_simulate(reference, topology):
     design, sim = reference
     pools = {}
 
-    def ready(info):  # the Zenoh thread pools of each child (session.use_client_threads)
+    def ready(info):  # the Zenoh thread pools of each child (session.zenoh_runtime_for)
         for name, pid in info["pids"].items():
             tasks = Path(f"/proc/{pid}/task")
             pools[name] = set()

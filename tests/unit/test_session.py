@@ -1,18 +1,31 @@
-"""session.use_client_threads: Zenoh's thread pools of a client process, set unless the user chose their own."""
+"""session.open_session sizes Zenoh's thread pools by the session's mode, unless ZENOH_RUNTIME is set."""
 
+import json
 import os
+
+import pytest
 
 from itsobs_mesh.runtime import session
 
 
-def test_client_processes_get_one_zenoh_worker_unless_already_chosen(monkeypatch):
+def _config(mode):
+    return session.zenoh.Config.from_json5(json.dumps(session.default_config(connect=["tcp/127.0.0.1:7447"], mode=mode)))
+
+
+@pytest.mark.parametrize("mode, wanted", [("client", session.CLIENT_ZENOH_RUNTIME),
+                                          ("router", session.ROUTER_ZENOH_RUNTIME), ("peer", None)])
+def test_open_session_sets_zenoh_runtime_for_its_mode_only_while_opening(monkeypatch, mode, wanted):
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)  # restored after the test
-    session.use_client_threads(session.make_config([], ["tcp/127.0.0.1:7447"]))  # a peer: untouched
-    assert "ZENOH_RUNTIME" not in os.environ
-    client = session.zenoh.Config.from_json5(
-        session.json.dumps(session.default_config(connect=["tcp/127.0.0.1:7447"], mode="client")))
-    session.use_client_threads(client)
-    assert os.environ["ZENOH_RUNTIME"] == session.CLIENT_ZENOH_RUNTIME
+    seen = []
+    monkeypatch.setattr(session.zenoh, "open", lambda conf: seen.append(os.environ.get("ZENOH_RUNTIME")) or "s")
+    assert session.zenoh_runtime_for(_config(mode)) == wanted
+    assert session.open_session(_config(mode)) == "s"
+    assert seen == [wanted] and "ZENOH_RUNTIME" not in os.environ  # no child process inherits it
+
+
+def test_a_zenoh_runtime_set_by_the_user_is_kept(monkeypatch):
     monkeypatch.setenv("ZENOH_RUNTIME", "(rx: (worker_threads: 3))")
-    session.use_client_threads(client)
-    assert os.environ["ZENOH_RUNTIME"] == "(rx: (worker_threads: 3))"
+    seen = []
+    monkeypatch.setattr(session.zenoh, "open", lambda conf: seen.append(os.environ.get("ZENOH_RUNTIME")) or "s")
+    session.open_session(_config("client"))
+    assert seen == ["(rx: (worker_threads: 3))"] and os.environ["ZENOH_RUNTIME"] == "(rx: (worker_threads: 3))"
