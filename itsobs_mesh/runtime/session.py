@@ -41,6 +41,7 @@ KEEP_ALIVE = 4
 #   against 23-34 ms, every process's CPU 7-15 % lower.  Not one worker for a router: a link that dies
 #   without a reset can block a receiving thread in close() for the socket's linger time (see
 #   router.ROUTER_RX_THREADS); with one worker that would stall every link.
+# Three later runs with both: 0, 0 and 0 misses (fan-out max 15, 24 and 41 ms: the fan-out still varies).
 # Peers (--topology mesh) keep Zenoh's defaults (not measured).
 CLIENT_ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app))"
 ROUTER_ZENOH_RUNTIME = "(tx: (handover: rx), acc: (handover: rx))"
