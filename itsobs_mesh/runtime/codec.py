@@ -106,7 +106,8 @@ def _pack_constant(a: np.ndarray) -> dict:
     """``pack_array`` of an array that cannot change (not writeable, e.g. a sensor's C and R, or what a
     decoder returned), remembered by identity: every step's message carries the same C and R, and
     re-packing them cost the world and each AV a few array copies per step.  A writeable array is
-    packed afresh every time (it could have changed since)."""
+    packed afresh every time (it could have changed since); an array whose owner makes it writeable again
+    after it was packed would be served stale, so nothing in itsobs-mesh ever does."""
     hit = _PACKED.get(id(a))
     if hit is not None and hit[0] is a:
         return hit[1]
