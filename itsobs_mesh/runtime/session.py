@@ -32,19 +32,17 @@ LEASE_MS = 1000
 KEEP_ALIVE = 4
 
 # Zenoh's thread pools (its ZENOH_RUNTIME variable, RON syntax), chosen by the session's mode; Zenoh's
-# defaults are two receiving workers, one sending, one accepting.  Measured on highway-32 realtime (1200
-# steps, alternating runs on this 2-core machine):
-# * a client (agents, world, recorder: one link, to the router) runs every Zenoh task on one worker:
-#   misses 0 and 0 (with the router below) against 1299 and 0 with Zenoh's defaults everywhere;
-# * a router keeps its two receiving workers and runs its sending and accepting tasks on them: misses
-#   0 and 57 against 3499 and 5400 (clients as above), the world's longest tick fan-out 8-12 ms
-#   against 23-34 ms, every process's CPU 7-15 % lower.  Not one worker for a router: a link that dies
-#   without a reset can block a receiving thread in close() for the socket's linger time (see
-#   router.ROUTER_RX_THREADS); with one worker that would stall every link.
-# Three later runs with both: 0, 0 and 0 misses (fan-out max 15, 24 and 41 ms: the fan-out still varies).
-# Peers (--topology mesh) keep Zenoh's defaults (not measured).
+# defaults are two receiving workers, one sending, one accepting.  A client (agents, world, recorder:
+# one link, to the router) runs every Zenoh task on one worker: fewer threads to wake on a machine with
+# far more processes than cores (measured, highway-32 realtime 1200 steps: see the runtime benchmark).
+# Routers and peers keep Zenoh's defaults.  Zenoh 1.10 sets SO_LINGER to 10 s, so a router's link that
+# dies without a reset (a cut host, a paused peer whose socket buffers are full) blocks a receiving
+# thread in close() (router.ROUTER_RX_THREADS).  Measured: a launcher's router that ran its sending and
+# accepting tasks on its receiving workers cut realtime misses (0 and 57 against 3499 and 5400) and
+# tick fan-outs (8-12 ms against 23-34 ms), but in a lockstep run with an AV paused for 6 s it stopped
+# keeping its clients' links alive: 9 of 10 runs failed (AVs left), 2 of 3 with four receiving
+# workers, 0 of 5 with Zenoh's defaults.
 CLIENT_ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app))"
-ROUTER_ZENOH_RUNTIME = "(tx: (handover: rx), acc: (handover: rx))"
 
 
 def zenoh_runtime_for(conf: zenoh.Config) -> str | None:
@@ -53,7 +51,7 @@ def zenoh_runtime_for(conf: zenoh.Config) -> str | None:
         mode = json.loads(conf.get_json("mode"))
     except Exception:  # no mode set: Zenoh's default (peer)
         return None
-    return {"client": CLIENT_ZENOH_RUNTIME, "router": ROUTER_ZENOH_RUNTIME}.get(mode)
+    return CLIENT_ZENOH_RUNTIME if mode == "client" else None
 
 
 class SessionConfigError(ValueError):

@@ -13,7 +13,7 @@ def _config(mode):
 
 
 @pytest.mark.parametrize("mode, wanted", [("client", session.CLIENT_ZENOH_RUNTIME),
-                                          ("router", session.ROUTER_ZENOH_RUNTIME), ("peer", None)])
+                                          ("router", None), ("peer", None)])
 def test_open_session_sets_zenoh_runtime_for_its_mode_only_while_opening(monkeypatch, mode, wanted):
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)  # restored after the test
     seen = []
