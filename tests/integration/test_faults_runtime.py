@@ -315,3 +315,36 @@ link = ["c", "d"]
     rep = R.report(out)
     assert [(p["start_step"], p["end_step"]) for p in rep.phases] == \
         [(p["start_step"], p["end_step"]) for p in res.summary["phases"]]
+
+
+def test_lockstep_run_survives_a_long_pause_of_an_av(tmp_path):
+    """A paused AV in a fast lockstep run: the router's link to it fills up and is closed when its lease
+    runs out.  The run must go on and finish with every AV (measured: a router whose sending tasks shared
+    its receiving workers stopped keeping the other clients' links alive here, and AVs left the run)."""
+    path = _shortened(tmp_path, "paper-fig1", 6000)
+    scn = load_scenario(path)
+    info: dict = {}
+    step = {"k": 0}
+    results: dict = {}
+
+    def driver():
+        try:
+            while "ep" not in info or step["k"] < 500:
+                time.sleep(0.05)
+            results["pause"] = _inject(info["run"], info["ep"], "pause", "b")
+            time.sleep(6.0)  # well past the 1 s lease, while the others run on at full speed
+            results["resume"] = _inject(info["run"], info["ep"], "resume", "b")
+        except Exception as exc:  # reported by the assertions below
+            results["error"] = exc
+
+    t = threading.Thread(target=driver, daemon=True)
+    t.start()
+    res = _run(path, simple_design(scn), on_started=lambda i: info.update(run=i["run_id"], ep=i["endpoints"][0]),
+               progress=lambda p: step.update(k=p.step), run_timeout=240)
+    t.join(30)
+    assert "error" not in results, results.get("error")
+    assert all(results[k].returncode == 0 for k in ("pause", "resume")), results
+    s = res.summary
+    assert s["completed"] and s["steps"] == 6000
+    assert sorted(s["agents_reporting"]) == ["a", "b", "c", "d"]
+    assert np.all(np.isfinite(res.estimates[-1])), "an AV has no estimate at the last step"
