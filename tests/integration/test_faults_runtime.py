@@ -189,33 +189,43 @@ def _inject(run_id: str, endpoint: str, *args: str, timeout: float = 30.0) -> su
                           capture_output=True, text=True, timeout=timeout, env=env)
 
 
-def test_realtime_pause_detected_others_go_on_resume_catches_up_and_inject_errors(tmp_path):
-    path = _shortened(tmp_path, "paper-fig1", 300)
-    scn = load_scenario(path)
-    design = default_design(scn)
+def _run_injecting(path: Path, design, at_step: int, inject, **kw):
+    """``_run``, and once the world reports step ``at_step``, ``inject(run_id, endpoint, results)`` on a thread
+    of its own (``itsobs-mesh inject`` from outside, as a user would).  Returns (run result, results); an
+    exception in ``inject`` is kept as ``results["error"]``."""
     info: dict = {}
     step = {"k": 0}
     results: dict = {}
 
     def driver():
         try:
-            while "ep" not in info or step["k"] < 60:
+            while "ep" not in info or step["k"] < at_step:
                 time.sleep(0.05)
-            run_id, ep = info["run"], info["ep"]
-            results["unknown"] = _inject(run_id, ep, "kill", "zz")
-            results["nolink"] = _inject(run_id, ep, "link-down", "b", "d")
-            results["pause"] = _inject(run_id, ep, "pause", "b")
-            time.sleep(3.0)
-            results["resume"] = _inject(run_id, ep, "resume", "b")
-        except Exception as exc:  # reported by the assertions below
+            inject(info["run"], info["ep"], results)
+        except Exception as exc:  # reported by the caller's assertions
             results["error"] = exc
 
     t = threading.Thread(target=driver, daemon=True)
     t.start()
-    res = _run(path, design, mode="realtime",
-               on_started=lambda i: info.update(run=i["run_id"], ep=i["endpoints"][0]),
-               progress=lambda p: step.update(k=p.step))
+    res = _run(path, design, on_started=lambda i: info.update(run=i["run_id"], ep=i["endpoints"][0]),
+               progress=lambda p: step.update(k=p.step), **kw)
     t.join(30)
+    return res, results
+
+
+def test_realtime_pause_detected_others_go_on_resume_catches_up_and_inject_errors(tmp_path):
+    path = _shortened(tmp_path, "paper-fig1", 300)
+    scn = load_scenario(path)
+    design = default_design(scn)
+
+    def inject(run_id, ep, results):
+        results["unknown"] = _inject(run_id, ep, "kill", "zz")
+        results["nolink"] = _inject(run_id, ep, "link-down", "b", "d")
+        results["pause"] = _inject(run_id, ep, "pause", "b")
+        time.sleep(3.0)
+        results["resume"] = _inject(run_id, ep, "resume", "b")
+
+    res, results = _run_injecting(path, design, 60, inject, mode="realtime")
     assert "error" not in results, results.get("error")
     u = results["unknown"]
     assert u.returncode == 2 and "unknown AV 'zz'" in u.stderr, (u.returncode, u.stderr)
@@ -323,25 +333,13 @@ def test_lockstep_run_survives_a_long_pause_of_an_av(tmp_path):
     its receiving workers stopped keeping the other clients' links alive here, and AVs left the run)."""
     path = _shortened(tmp_path, "paper-fig1", 6000)
     scn = load_scenario(path)
-    info: dict = {}
-    step = {"k": 0}
-    results: dict = {}
 
-    def driver():
-        try:
-            while "ep" not in info or step["k"] < 500:
-                time.sleep(0.05)
-            results["pause"] = _inject(info["run"], info["ep"], "pause", "b")
-            time.sleep(6.0)  # well past the 1 s lease, while the others run on at full speed
-            results["resume"] = _inject(info["run"], info["ep"], "resume", "b")
-        except Exception as exc:  # reported by the assertions below
-            results["error"] = exc
+    def inject(run_id, ep, results):
+        results["pause"] = _inject(run_id, ep, "pause", "b")
+        time.sleep(6.0)  # well past the 1 s lease, while the others run on at full speed
+        results["resume"] = _inject(run_id, ep, "resume", "b")
 
-    t = threading.Thread(target=driver, daemon=True)
-    t.start()
-    res = _run(path, simple_design(scn), on_started=lambda i: info.update(run=i["run_id"], ep=i["endpoints"][0]),
-               progress=lambda p: step.update(k=p.step), run_timeout=240)
-    t.join(30)
+    res, results = _run_injecting(path, simple_design(scn), 500, inject, run_timeout=240)
     assert "error" not in results, results.get("error")
     assert all(results[k].returncode == 0 for k in ("pause", "resume")), results
     s = res.summary
