@@ -23,7 +23,9 @@ What an agent does (DESIGN.md §1, §5):
 
 Anything that does not decode or validate (codec errors, wrong sender for its key, a step too old
 or too far ahead) is dropped, counted in ``decode_errors`` and logged once per message with the
-key — the agent keeps running.  The agent exits on ``ctl/stop``, SIGINT/SIGTERM, when the launcher's
+key — the agent keeps running.  (A neighbour's message is filed by the step it looks like it has and
+decoded in the step loop, with the others of its step; one that fails there is counted then, and
+its sender is still waited for.)  The agent exits on ``ctl/stop``, SIGINT/SIGTERM, when the launcher's
 token (``--launcher``) goes away, or when the world's token goes away after the run started and stays
 away ``--world-timeout`` s (3 s after the last step).  A host whose link is cut for less than that
 heals by itself: Zenoh reconnects, the ticks resume, and an AV that missed more than ``REJOIN_GAP``
@@ -74,6 +76,7 @@ FAULT_WAIT_S = 5.0  # how long a tick may wait for the fault the world announced
 REJOIN_GAP = 20  # cut off from the world for more ticks than this, the AV restarts from its neighbours' estimates
 LOCKSTEP_AHEAD = 2  # a neighbour may be at most this many steps ahead of our last completed step
 REALTIME_AHEAD = 50  # in realtime a slow agent may lag the others by this many steps
+MAX_HELD = 8  # payloads of one sender and step kept for the step loop to decode (a flood of look-alikes is dropped)
 STALE_KEEP = REALTIME_AHEAD  # realtime: messages this many steps old are "late" (counted), older are errors
 
 
@@ -251,21 +254,26 @@ class Agent:
         if sender is None:
             self._bad(key, "not the key of an in-neighbour")
             return
-        try:
-            m = codec.decode_av_message(sample.payload.to_bytes(), sender=sender, dim=self.dim, cache=self._matrices)
-        except codec.CodecError as exc:
-            self._bad(key, str(exc))
-            return
+        payload = sample.payload.to_bytes()
+        step = codec.peek_av_step(payload)  # only the step here: the step loop decodes a step's messages together
+        if step is None:  # not laid out as our encoder does: decode it here, to name what is wrong
+            try:
+                step = codec.decode_av_message(payload, sender=sender, dim=self.dim).step
+            except codec.CodecError as exc:
+                self._bad(key, str(exc))
+                return
         faults = self.faults
-        delay = faults.delay_of((sender, self.me), m.step) if isinstance(faults, rfaults.FaultTimeline) else 0.0
+        delay = faults.delay_of((sender, self.me), step) if isinstance(faults, rfaults.FaultTimeline) else 0.0
         if delay > 0:  # a delayed arc: the message reaches the step loop only after `delay` ms
-            t = threading.Timer(delay / 1000.0, self._accept, args=(key, sender, m))
+            t = threading.Timer(delay / 1000.0, self._accept, args=(key, sender, step, payload))
             t.daemon = True
             t.start()
             return
-        self._accept(key, sender, m)
+        self._accept(key, sender, step, payload)
 
-    def _accept(self, key: str, sender: str, m: codec.AvMessage) -> None:
+    def _accept(self, key: str, sender: str, step: int, payload: bytes) -> None:
+        """File a message under its step, as a list of payloads still to be decoded (normally one: a garbage
+        message that looks like one of this step must not shadow the real one, see ``_decode_heard``)."""
         with self.inbox.cond:
             ahead = LOCKSTEP_AHEAD if self.mode != "realtime" else REALTIME_AHEAD
             # an AV joining a running run (restart) judges steps by the newest tick it holds: the
@@ -273,28 +281,27 @@ class Agent:
             # (and the neighbours' messages can even precede its own tick, which the world puts per AV)
             base = self.k if self.started or not self.inbox.sensors else max(self.inbox.sensors) - 1
             if self.rejoin and not self.started and not self.inbox.sensors:
-                base = max(0, m.step - 1)  # no tick yet: keep the newest few steps only
-                for s in [s for s in self.inbox.msgs if s < m.step - LOCKSTEP_AHEAD]:
+                base = max(0, step - 1)  # no tick yet: keep the newest few steps only
+                for s in [s for s in self.inbox.msgs if s < step - LOCKSTEP_AHEAD]:
                     del self.inbox.msgs[s]
-            if m.step <= base:
-                if self.mode == "realtime" and m.step > self.k - STALE_KEEP:
+            if step <= base:
+                if self.mode == "realtime" and step > self.k - STALE_KEEP:
                     with self._lock:
                         self.counters.late += 1
                     return
-                reason = f"stale step {m.step} (this AV finished step {self.k})"
-            elif m.step > base + ahead:
-                reason = f"future step {m.step} (this AV finished step {self.k}, accepts up to {base + ahead})"
-            elif sender in self.inbox.msgs.get(m.step, {}):
-                reason = f"duplicate message for step {m.step}"
+                reason = f"stale step {step} (this AV finished step {self.k})"
+            elif step > base + ahead:
+                reason = f"future step {step} (this AV finished step {self.k}, accepts up to {base + ahead})"
+            elif not isinstance(held := self.inbox.msgs.setdefault(step, {}).setdefault(sender, []), list):
+                reason = f"duplicate message for step {step}"  # one of this sender and step was decoded already
+            elif len(held) >= MAX_HELD:
+                reason = f"more than {MAX_HELD} messages for step {step} not decoded yet"
             else:
-                got = self.inbox.msgs.setdefault(m.step, {})
-                got[sender] = m
-                with self._lock:
-                    self.counters.received += 1
+                held.append(payload)
                 # wake the step loop only when this completes what it waits for (saves a context
                 # switch per neighbour message); liveliness changes and ticks wake it too
                 awaited = self._awaited
-                if awaited is not None and m.step == self.k + 1 and sender in awaited:
+                if awaited is not None and step == self.k + 1 and sender in awaited:
                     awaited.discard(sender)
                     if not awaited:
                         self.inbox.cond.notify_all()
@@ -453,6 +460,39 @@ class Agent:
                 cond.wait(0.2)
         return None
 
+    def _decode_heard(self, step: int) -> dict[str, codec.AvMessage]:
+        """Decode the messages of ``step`` filed since the last call (under ``inbox.cond``): a sender's first
+        valid payload is its message; the others are dropped and counted (a bad one as an error, one after
+        a good one as a duplicate), as the callback would have.  A sender left without a valid one is
+        waited for again.  (Decoding a step's messages together, on one woken thread, is cheaper than
+        in each message's callback: measured on highway-32, see ``codec.peek_av_step``.)"""
+        got = self.inbox.msgs.get(step)
+        if got is None:
+            return {}
+        for sender, held in list(got.items()):
+            if type(held) is not list:
+                continue
+            m = None
+            for payload in held:
+                if m is not None:
+                    self._bad(self.keys.msg(sender), f"duplicate message for step {step}")
+                    continue
+                try:
+                    m = codec.decode_av_message(payload, sender=sender, dim=self.dim, cache=self._matrices)
+                except codec.CodecError as exc:
+                    self._bad(self.keys.msg(sender), str(exc))
+                    continue
+                if m.step != step:
+                    self._bad(self.keys.msg(sender), f"its step {m.step} is not the step {step} it looked like")
+                    m = None
+            if m is None:
+                del got[sender]
+            else:
+                got[sender] = m
+                with self._lock:
+                    self.counters.received += 1
+        return got
+
     def _await_fault(self, step: int, seq: int) -> None:
         """The world announced fault ``seq`` before this tick but it has not reached us yet: wait for it
         (bounded) so that this step applies the same fault state as the world and ``simulate``."""
@@ -520,7 +560,7 @@ class Agent:
             t2 = time.perf_counter()
             with cond:
                 while not self.stop.is_set():
-                    got = self.inbox.msgs.get(step, {})
+                    got = self._decode_heard(step)
                     waiting = self._waiting(step, got)
                     if not waiting:
                         break
@@ -536,7 +576,8 @@ class Agent:
                 self._awaited = None
                 if self.stop.is_set():
                     break
-                got = self.inbox.msgs.pop(step, {})
+                got = self._decode_heard(step)
+                self.inbox.msgs.pop(step, None)
                 t3 = time.perf_counter()
                 faults, seed = self.faults, self.fault_seed
             estimates: dict[int, np.ndarray] = {} if fresh else {self.i: self.est}

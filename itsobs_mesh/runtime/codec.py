@@ -303,6 +303,36 @@ def decode_av_message(payload: bytes, *, sender: str | None = None, dim: int | N
     return AvMessage(step, who, x, meas, _float(o, "at"))
 
 
+def _av_prefix() -> bytes:
+    head = msgpack.packb({"v": SCHEMA_VERSION, "t": "av", "k": 0, **{f: None for f in sorted(_AV_FIELDS - {"k"})}})
+    return head[:head.index(msgpack.packb("k")) + 2]  # the map's header and first entries, up to "k"
+
+
+_AV_PREFIX = _av_prefix()
+
+
+def peek_av_step(payload: bytes) -> int | None:
+    """The step of an AV message laid out as ``encode_av_message`` lays it out (msgpack leaves the order
+    of a map to its encoder: ours starts with ``v``, ``t``, ``k``), read from its first bytes; None for
+    any other layout.  A look for filing the message, not a check: ``decode_av_message`` still checks
+    everything, the step included.
+
+    Why: an agent's network callback, which runs once per neighbour message on a thread just woken with
+    cold caches, only needs the step; it costs a few byte comparisons instead of unpacking the message,
+    and the decoding of a step's messages happens together in the step loop (``Agent._decode_heard``)."""
+    n = len(_AV_PREFIX)
+    if type(payload) is not bytes or not payload.startswith(_AV_PREFIX) or len(payload) < n + 5:
+        return None
+    t = payload[n]
+    if t < 0x80:  # positive fixint
+        return t
+    width = _UINT_WIDTH.get(t)
+    return None if width is None else int.from_bytes(payload[n + 1:n + 1 + width], "big")
+
+
+_UINT_WIDTH = {0xcc: 1, 0xcd: 2, 0xce: 4, 0xcf: 8}  # msgpack's uint 8/16/32/64 markers
+
+
 # SensorReading ----------------------------------------------------------------
 
 

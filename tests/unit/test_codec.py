@@ -235,3 +235,27 @@ def test_finiteness_check_catches_nan_and_inf_among_large_finite_values():
         x[3] = bad
         with pytest.raises(CodecError, match="NaN or Inf"):
             codec.decode_av_message(codec.encode_av_message(av_msg(estimate=x)), sender="a", dim=DIM)
+
+
+@pytest.mark.parametrize("step", [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**64 - 1])
+def test_peek_av_step_reads_the_step_our_encoder_writes(step):
+    m = av_msg(step=step)
+    assert codec.peek_av_step(codec.encode_av_message(m)) == step
+    assert codec.peek_av_step(codec.encode_av_message(av_msg(step=step, measurement=None))) == step
+
+
+def test_peek_av_step_gives_none_for_any_other_layout():
+    good = codec.encode_av_message(av_msg(step=300))
+    reordered = msgpack.packb(dict(reversed(list(msgpack.unpackb(good, raw=False).items()))), use_bin_type=True)
+    assert codec.decode_av_message(reordered, sender="a", dim=DIM).step == 300  # valid, just not our layout
+    for payload in (reordered, good[:len(codec._AV_PREFIX) + 2], b"", b"\x00" * 40, bytearray(good),
+                    codec.encode_sensor(codec.SensorReading(3, "a", 10))):
+        assert codec.peek_av_step(payload) is None
+
+
+@settings(max_examples=300, deadline=None)
+@given(tail=st.binary(max_size=40), prefixed=st.booleans())
+def test_peek_av_step_never_raises(tail, prefixed):
+    payload = (codec._AV_PREFIX if prefixed else b"") + tail
+    out = codec.peek_av_step(payload)
+    assert out is None or (isinstance(out, int) and out >= 0)
