@@ -13,8 +13,10 @@ What an agent does (DESIGN.md §1, §5):
    tick and carries y_{me,k} when the AV senses).  The agent publishes its one message of step k,
    (x̂_{me,k-1|k-1}, y_{me,k}, C, R), then waits for its in-neighbours' messages of step k:
    *lockstep* (the reading's deadline is 0): until every in-neighbour whose liveliness token is
-   present has been heard — a neighbour that is gone is skipped, and a live one that stays silent
-   longer than ``--stall-timeout`` is given up on (counted as a miss, logged);
+   present has been heard — a neighbour that is gone is skipped, so is one the next tick names as
+   skipped by the world, and a live one that stays silent longer than ``--stall-timeout`` is given up
+   on (counted as a miss and a stall, logged); an AV the world went on without (paused, cut off) skips
+   to the newest tick it holds;
    *realtime*: until all are heard, the deadline passes, or the next tick arrives; each live
    in-neighbour not heard by then is a deadline miss, and its late message is dropped.
 3. Runs the observer step (``observer.StepPlans``, as ``simulate``) on what it heard (weights
@@ -228,13 +230,20 @@ class Agent:
 
     def _waiting(self, step: int, got: dict) -> list[str]:
         """In-neighbours whose message of ``step`` is still awaited: not heard yet, token present, not
-        paused or dead by the fault state, and present when this step's tick came (a neighbour that
-        rejoins mid-step did not get that tick)."""
+        paused or dead by the fault state, present when this step's tick came (a neighbour that
+        rejoins mid-step did not get that tick), and not named by the next tick as one the world went on
+        without (call under ``inbox.cond``)."""
         faults = self.faults
         present = self.live.present("av")
         silent = faults.state_at(step).silent if isinstance(faults, rfaults.FaultTimeline) else ()
         return [j for j in self.in_nbrs if j not in got and j in present and j not in silent
-                and self._appeared.get(j, 0.0) <= self._t_tick]
+                and self._appeared.get(j, 0.0) <= self._t_tick and j not in self._skipped_by_world(step)]
+
+    def _skipped_by_world(self, step: int) -> tuple[str, ...]:
+        """The AVs whose message of ``step`` the world went on without, as the tick of step + 1 names them
+        (if it is here; under ``inbox.cond``)."""
+        nxt = self.inbox.sensors.get(step + 1)
+        return nxt.skipped if nxt is not None else ()
 
     def _sent(self, step: int) -> np.ndarray:
         """The estimate this AV publishes at ``step``: its own, unless it plays a compromised vehicle."""
@@ -290,7 +299,7 @@ class Agent:
                         self.counters.late += 1
                     return
                 reason = f"stale step {step} (this AV finished step {self.k})"
-            elif step > base + ahead:
+            elif step > base + ahead and not self._behind(step):
                 reason = f"future step {step} (this AV finished step {self.k}, accepts up to {base + ahead})"
             elif not isinstance(held := self.inbox.msgs.setdefault(step, {}).setdefault(sender, []), list):
                 reason = f"duplicate message for step {step}"  # one of this sender and step was decoded already
@@ -298,6 +307,8 @@ class Agent:
                 reason = f"more than {MAX_HELD} messages for step {step} not decoded yet"
             else:
                 held.append(payload)
+                if step > base + ahead:
+                    self._keep_newest(base + ahead)
                 # wake the step loop only when this completes what it waits for (saves a context
                 # switch per neighbour message); liveliness changes and ticks wake it too
                 awaited = self._awaited
@@ -355,6 +366,24 @@ class Agent:
             t.start()
         with self.inbox.cond:
             self.inbox.cond.notify_all()
+
+    def _behind(self, step: int) -> bool:
+        """Whether a neighbour's message of ``step``, past the steps this AV accepts, is to be kept all the
+        same: in lockstep, once started, it means the world went on without this AV (it was paused, or its
+        link was cut), which skips to the current step — and a neighbour's message of a step can arrive
+        before the tick of that step.  Steps of the run only; ``_keep_newest`` bounds how many are kept.
+
+        Measured why: fig1, 6000 steps, AV b paused 6 s then resumed — its neighbours' messages of the step it
+        skipped to came before its tick, were dropped as "future", and b, a, c and the world each waited
+        --stall-timeout (10 s) for the other; 1 run in 3 stalled so."""
+        return self.started and self.mode == "lockstep" and bool(self.steps_total) and step <= self.steps_total
+
+    def _keep_newest(self, limit: int) -> None:
+        """Of the steps past ``limit`` (kept by ``_behind``), keep the newest ``LOCKSTEP_AHEAD + 1`` (under
+        ``inbox.cond``): an AV left behind needs the current step's messages only."""
+        far = sorted(s for s in self.inbox.msgs if s > limit)
+        for s in far[:-(LOCKSTEP_AHEAD + 1)]:
+            del self.inbox.msgs[s]
 
     def _owner_check(self, role: str, ident: str, waited: float) -> None:
         if self.live is not None and not self.live.is_alive(role, ident) and not self.stop.is_set():
@@ -448,14 +477,22 @@ class Agent:
     def _wait_sensor(self, step: int) -> codec.SensorReading | None:
         cond = self.inbox.cond
         with cond:
+            sensors = self.inbox.sensors
             while not self.stop.is_set():
-                r = self.inbox.sensors.pop(step, None)
+                newest = max(sensors, default=0)
+                if newest > step and sensors[newest].deadline_ms == 0:
+                    # lockstep: a tick past this step means the world went on without us (we were paused
+                    # or cut off, or join a running run): skip to its current step, the newest tick
+                    # (measured: a resumed AV that took its ticks in turn spent seconds on thousands of
+                    # stale steps, each message an error at its neighbours, who waited for it meanwhile)
+                    return None
+                r = sensors.pop(step, None)
                 if r is not None:
                     return r
-                later = [s for s in self.inbox.sensors if s > step]
-                if later:
-                    # we fell behind the world's clock (realtime), missed ticks while paused, or join a
-                    # running run: skip to the oldest tick we still have
+                if newest > step:
+                    # realtime: we fell behind the world's clock, or join a running run: skip to the
+                    # oldest tick we still have (the step loop does not wait for neighbours in a step
+                    # whose next tick is here)
                     return None
                 cond.wait(0.2)
         return None
@@ -519,8 +556,12 @@ class Agent:
             if reading is None:
                 if self.stop.is_set():
                     break
-                with cond:  # catch-up: jump to the oldest pending tick, keep our estimate
-                    nxt = min(s for s in self.inbox.sensors if s > step)
+                with cond:  # catch-up, keeping our estimate: to the newest tick (lockstep), the oldest (realtime)
+                    sensors = self.inbox.sensors
+                    newest = max(sensors)
+                    nxt = newest if sensors[newest].deadline_ms == 0 else min(s for s in sensors if s > step)
+                    for s in [s for s in sensors if s < nxt]:
+                        del sensors[s]
                     skipped = nxt - step
                     self.k = nxt - 1
                     for s in [s for s in self.inbox.msgs if s <= self.k]:
@@ -558,6 +599,7 @@ class Agent:
 
             deadline = t_recv + (reading.deadline_ms / 1000.0 if realtime else self.stall_timeout)
             t2 = time.perf_counter()
+            overtaken = 0  # lockstep: the tick of a later step that ended the wait (the world went on without us)
             with cond:
                 while not self.stop.is_set():
                     got = self._decode_heard(step)
@@ -565,9 +607,11 @@ class Agent:
                     if not waiting:
                         break
                     self._awaited = set(waiting)  # a message only wakes us when it is the last of these
-                    if any(s > step + (0 if realtime else 1) for s in self.inbox.sensors):
+                    newest = max(self.inbox.sensors, default=0)
+                    if newest > step + (0 if realtime else 1):
                         # realtime: the next tick is here, this step's deadline has passed; lockstep: a
                         # tick two steps on means the world went on without us (we were paused)
+                        overtaken = 0 if realtime else newest
                         break
                     left = deadline - time.monotonic()
                     if left <= 0:
@@ -578,6 +622,9 @@ class Agent:
                     break
                 got = self._decode_heard(step)
                 self.inbox.msgs.pop(step, None)
+                # the neighbours still awaited when the wait ended are the ones missed (the others not heard
+                # are gone, silent, rejoined mid-step or skipped by the world: not waited for)
+                unheard = set(self._waiting(step, got)) if len(got) < len(self.in_nbrs) else ()
                 t3 = time.perf_counter()
                 faults, seed = self.faults, self.fault_seed
             estimates: dict[int, np.ndarray] = {} if fresh else {self.i: self.est}
@@ -588,12 +635,10 @@ class Agent:
             n_gone = n_undelivered = 0
             # the fault state of this step, looked up once (a FaultTimeline's state, or a FaultState set directly)
             arcs = faults.state_at(step) if isinstance(faults, rfaults.FaultTimeline) else faults
-            silent = arcs.silent if isinstance(faults, rfaults.FaultTimeline) else ()
-            present = self.live.present("av") if len(got) < len(self.in_nbrs) else ()
             for j in self.in_nbrs:
                 m = got.get(j)
                 if m is None:
-                    if j in present and j not in silent:
+                    if j in unheard:
                         missed.append(j)
                     else:
                         n_gone += 1
@@ -638,9 +683,12 @@ class Agent:
                 if realtime:
                     self.counters.deadline_misses += len(missed)
                 elif missed:
-                    self.counters.stalls += len(missed)
+                    self.counters.stalls += 0 if overtaken else len(missed)
                     self.counters.deadline_misses += len(missed)
-            if missed and not realtime:
+            if missed and overtaken:
+                log.warning("agent %s: step %d: the world went on to step %d without this AV; not waiting for %s",
+                            self.me, step, overtaken, ", ".join(missed))
+            elif missed and not realtime:
                 log.warning("agent %s: step %d: gave up on %s after %.1f s without a message",
                             self.me, step, ", ".join(missed), self.stall_timeout)
             if step == reading.steps:

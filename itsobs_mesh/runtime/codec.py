@@ -27,7 +27,7 @@ import numpy as np
 
 from itsobs_mesh.observer import Measurement
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: a sensor reading names the AVs the world went on without at the step before
 MAX_PAYLOAD = 8 * 1024 * 1024  # bytes; a bigger payload is rejected before unpacking
 _F8 = np.dtype("<f8")
 _DTYPES = {"<f8": _F8}
@@ -58,6 +58,9 @@ class SensorReading:
     tick_at: float = 0.0  # world's wall clock when the step started
     deadline_ms: float = 0.0  # realtime mode: how long the AV waits for neighbours; 0 = lockstep
     fault_seq: int = -1  # the newest fault the world announced (ctl/fault seq) before this tick; -1: none
+    # lockstep: the AVs whose message of the previous step the world went on without (paused, cut off,
+    # joined after that step's tick, given up on): their neighbours stop waiting for it too
+    skipped: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -338,10 +341,11 @@ _UINT_WIDTH = {0xcc: 1, 0xcd: 2, 0xce: 4, 0xcf: 8}  # msgpack's uint 8/16/32/64 
 
 def encode_sensor(r: SensorReading) -> bytes:
     return _pack("sensor", {"k": r.step, "av": r.av, "n": r.steps, "m": _pack_measurement(r.measurement),
-                            "at": float(r.tick_at), "dl": float(r.deadline_ms), "fs": int(r.fault_seq)})
+                            "at": float(r.tick_at), "dl": float(r.deadline_ms), "fs": int(r.fault_seq),
+                            "sk": list(r.skipped)})
 
 
-_SENSOR_FIELDS = frozenset({"k", "av", "n", "m", "at", "dl", "fs"})
+_SENSOR_FIELDS = frozenset({"k", "av", "n", "m", "at", "dl", "fs", "sk"})
 
 
 def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = None,
@@ -356,8 +360,11 @@ def decode_sensor(payload: bytes, *, av: str | None = None, dim: int | None = No
     step, steps = _int(o, "k", 1), _int(o, "n", 1)
     if step > steps:
         raise CodecError(f"step {step} is past the run's {steps} steps")
+    sk = o["sk"]
+    if type(sk) is not list or not all(type(a) is str and a for a in sk):
+        raise CodecError(f"skipped: expected a list of AV ids, got {sk!r}")
     return SensorReading(step, who, steps, _unpack_measurement(o["m"], dim, cache, who), _float(o, "at"), dl,
-                         _int(o, "fs", -1))
+                         _int(o, "fs", -1), tuple(sk))
 
 
 # Truth --------------------------------------------------------------------------

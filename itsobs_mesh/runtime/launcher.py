@@ -477,6 +477,7 @@ def _assemble(result_file: Path, statuses: dict, scn: Scenario, params, spawned,
         row["decode_errors"] = st.get("decode_errors")
         row["received"] = st.get("received")
         row["late"] = st.get("late")
+        row["stalls"] = st.get("stalls")  # lockstep: live neighbours given up on after --stall-timeout
         row["miss_steps"] = [st.get("miss_first"), st.get("miss_last")] if st.get("miss_first") is not None else None
         if st.get("received") is not None:
             delivered += st["received"]

@@ -9,7 +9,8 @@ without sensors gets an empty one: it is also the step tick) and the truth on ``
 
 Clock: *lockstep* — step k+1 is published once every AV whose liveliness token is present has
 published its message of step k (an AV that vanishes is no longer waited for; a live one silent
-for ``--stall-timeout`` is given up on, logged).  *realtime* — step k is published at t0 + (k−1)·dt
+for ``--stall-timeout`` is given up on, logged), and tick k+1 names the AVs it went on without at step k
+(their neighbours stop waiting for them too).  *realtime* — step k is published at t0 + (k−1)·dt
 of wall-clock time whatever the AVs do; AVs wait for neighbours ``deadline_fraction``·dt at most and
 never past the next tick.
 
@@ -333,14 +334,31 @@ class WorldProcess:
         seq = self.faults.timeline.seq
         return k, x, truth, readings, now, seq, self._encode_sensors(k, readings, now, seq)
 
-    def _encode_sensors(self, k: int, readings: dict, now: float, seq: int) -> dict[str, bytes]:
-        return {a: codec.encode_sensor(codec.SensorReading(k, a, self.steps, readings.get(a), now, self.deadline_ms, seq))
+    def _encode_sensors(self, k: int, readings: dict, now: float, seq: int,
+                        skipped: tuple[str, ...] = ()) -> dict[str, bytes]:
+        return {a: codec.encode_sensor(codec.SensorReading(k, a, self.steps, readings.get(a), now, self.deadline_ms, seq,
+                                                           skipped))
                 for a in self.ids}
+
+    def _skipped(self, k: int) -> tuple[str, ...]:
+        """Lockstep: the AVs whose message of step k−1 the world goes on without.  The tick of step k names
+        them, so that their neighbours stop waiting for it too: an AV decides by liveliness whom to wait
+        for, and a neighbour whose token reappeared just before its tick k−1 (a resumed or reconnected AV)
+        may not have got that tick, which the world published before it reappeared — measured: 1 run in 3
+        of fig1 with AV b paused for 6 s stalled 10 s so, b's neighbours waiting for b's message of that step."""
+        if self.mode != "lockstep" or k <= 1:
+            return ()
+        # the gone and the silent too: an AV's view of who is present, or of a fault's step, can differ
+        # from the world's (measured: with only present, not silent ones named, 1 run in 8 still stalled)
+        with self.cond:
+            return tuple(a for a in self.ids if self.latest[a] < k - 1)
 
     def _publish(self, prepared, sensor_pubs, truth_pub) -> None:
         k, x, truth, readings, now, seq, sensors = prepared
-        if self.faults.timeline.seq != seq:  # a fault was announced since: the ticks name it (agents wait for it)
-            sensors = self._encode_sensors(k, readings, now, self.faults.timeline.seq)
+        skipped = self._skipped(k)
+        if self.faults.timeline.seq != seq or skipped:  # re-encoded, rarely: a fault announced since (the
+            # ticks name it, agents wait for it), or AVs the world went on without
+            sensors = self._encode_sensors(k, readings, now, self.faults.timeline.seq, skipped)
         self.truth[k] = x
         truth_pub.put(truth)
         t0 = time.monotonic()

@@ -84,3 +84,75 @@ def test_stale_and_future_steps_are_dropped_on_arrival(agent_c):
     ag._accept("k", "a", 5, _msg(5, "a", dim))
     ag._accept("k", "a", 5 + A.LOCKSTEP_AHEAD + 1, _msg(5 + A.LOCKSTEP_AHEAD + 1, "a", dim))
     assert ag.inbox.msgs == {} and ag.counters.decode_errors == 2
+
+
+class _Live:
+    """Liveliness as the step loop's helpers read it: every AV's token present."""
+
+    def __init__(self, ids):
+        self.ids = set(ids)
+
+    def present(self, role):
+        return set(self.ids) if role == "av" else set()
+
+
+def _tick(step: int, av: str = "c", steps: int = 100, deadline_ms: float = 0.0, skipped=()) -> codec.SensorReading:
+    return codec.SensorReading(step, av, steps, None, 0.0, deadline_ms, -1, tuple(skipped))
+
+
+def _started_lockstep(ag, k: int, steps: int = 100):
+    ag.started, ag.mode, ag.k, ag.steps_total = True, "lockstep", k, steps
+    ag.live = _Live(ag.ids)
+
+
+def test_a_lockstep_av_left_behind_keeps_its_neighbours_newest_messages(agent_c):
+    """Paused or cut off, an AV gets its neighbours' messages of the current step before the tick it skips to."""
+    ag, dim = agent_c, agent_c.dim
+    _started_lockstep(ag, k=10)
+    for step in (50, 51, 52, 53, 54):
+        ag._accept("k", "a", step, _msg(step, "a", dim))
+    assert sorted(ag.inbox.msgs) == [52, 53, 54]  # the newest LOCKSTEP_AHEAD + 1 steps
+    assert ag.counters.decode_errors == 0
+    ag._accept("k", "a", 51, _msg(51, "a", dim))  # older than what is kept: not kept, and not an error
+    assert sorted(ag.inbox.msgs) == [52, 53, 54] and ag.counters.decode_errors == 0
+    ag._accept("k", "a", 101, _msg(101, "a", dim))  # past the run's last step: an error
+    assert ag.counters.decode_errors == 1 and 101 not in ag.inbox.msgs
+
+
+@pytest.mark.parametrize("state", ["not started", "realtime"])
+def test_far_future_messages_are_dropped_otherwise(agent_c, state):
+    ag, dim = agent_c, agent_c.dim
+    _started_lockstep(ag, k=10)
+    if state == "not started":
+        ag.started = False
+    else:
+        ag.mode = "realtime"
+    far = 10 + (A.REALTIME_AHEAD if state == "realtime" else A.LOCKSTEP_AHEAD) + 1
+    ag._accept("k", "a", far, _msg(far, "a", dim))
+    assert ag.inbox.msgs == {} and ag.counters.decode_errors == 1
+
+
+def test_lockstep_skips_to_the_newest_tick_realtime_takes_the_oldest(agent_c):
+    ag = agent_c
+    ag.inbox.sensors.update({11: _tick(11), 12: _tick(12), 40: _tick(40)})
+    assert ag._wait_sensor(11) is None  # the world went on without us: the step loop jumps to 40
+    ag.inbox.sensors.clear()
+    ag.inbox.sensors.update({11: _tick(11, deadline_ms=50.0), 12: _tick(12, deadline_ms=50.0)})
+    assert ag._wait_sensor(11).step == 11  # realtime: each tick in turn (its step does not wait)
+    ag.inbox.sensors.clear()
+    ag.inbox.sensors.update({11: _tick(11), 12: _tick(12)})  # lockstep: tick 12 needs our message of step 11
+    assert ag._wait_sensor(11) is None
+    ag.inbox.sensors.clear()
+    ag.inbox.sensors[11] = _tick(11)
+    assert ag._wait_sensor(11).step == 11
+
+
+def test_a_neighbour_the_world_went_on_without_is_not_waited_for(agent_c):
+    ag = agent_c
+    _started_lockstep(ag, k=10)
+    ag._t_tick = 1e12  # every token appeared before this step's tick
+    with ag.inbox.cond:
+        assert ag._waiting(11, {}) == list(ag.in_nbrs)
+        ag.inbox.sensors[12] = _tick(12, skipped=("a",))  # the next tick: the world went on without a's 11
+        assert ag._waiting(11, {}) == [j for j in ag.in_nbrs if j != "a"]
+        assert ag._waiting(12, {}) == list(ag.in_nbrs)  # at its next step a is waited for again

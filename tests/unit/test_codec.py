@@ -147,6 +147,17 @@ def test_sensor_validation():
         codec.decode_sensor(codec.encode_sensor(SensorReading(1, "d", 10, None, 0.0, -1.0)), av="d", dim=DIM)
     with pytest.raises(CodecError):  # an AV message is not a sensor reading
         codec.decode_sensor(codec.encode_av_message(av_msg()), av="a", dim=DIM)
+    for bad in ("a", [1], [""], None):
+        d = msgpack.unpackb(codec.encode_sensor(ok), raw=False)
+        d["sk"] = bad
+        with pytest.raises(CodecError, match="skipped"):
+            codec.decode_sensor(raw(d), av="d", dim=DIM)
+
+
+def test_sensor_reading_names_the_avs_the_world_went_on_without():
+    r = codec.decode_sensor(codec.encode_sensor(SensorReading(4, "d", 10, None, 0.0, 0.0, -1, ("a", "c"))), av="d")
+    assert r.skipped == ("a", "c")
+    assert codec.decode_sensor(codec.encode_sensor(SensorReading(4, "d", 10)), av="d").skipped == ()
 
 
 def test_oversized_payload_rejected_before_unpacking():

@@ -1,0 +1,38 @@
+"""The world process's ticks: in lockstep each names the AVs whose message of the step before the world
+went on without (``SensorReading.skipped``), so that their neighbours stop waiting for it too."""
+
+from __future__ import annotations
+
+from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime.keys import Keys
+from itsobs_mesh.runtime.world import WorldProcess
+
+
+class _Pub:
+    def __init__(self):
+        self.sent: list[bytes] = []
+
+    def put(self, payload: bytes) -> None:
+        self.sent.append(payload)
+
+
+def _publish_step(wp: WorldProcess) -> dict[str, codec.SensorReading]:
+    pubs = {a: _Pub() for a in wp.ids}
+    wp._publish(wp._prepare_step(), pubs, _Pub())
+    return {a: codec.decode_sensor(p.sent[-1], av=a) for a, p in pubs.items()}
+
+
+def test_a_lockstep_tick_names_the_avs_the_world_went_on_without(load):
+    wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="lockstep", steps=10)
+    assert all(r.skipped == () for r in _publish_step(wp).values())  # step 1: no step before it
+    wp.latest.update(a=1, b=0, c=1, d=1)  # b's message of step 1 never came (paused, cut off, given up on)
+    ticks = _publish_step(wp)
+    assert {r.step for r in ticks.values()} == {2} and all(r.skipped == ("b",) for r in ticks.values())
+    wp.latest.update(a=2, b=2, c=2, d=2)
+    assert all(r.skipped == () for r in _publish_step(wp).values())
+
+
+def test_realtime_ticks_name_nobody(load):
+    wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", steps=10)
+    _publish_step(wp)
+    assert all(r.skipped == () for r in _publish_step(wp).values())  # its AVs never wait past the next tick
