@@ -266,8 +266,17 @@ def runtime_lockstep(path: Path, steps: int, topology: str = "router") -> dict:
     return res.summary
 
 
+def _steal_s() -> float:
+    """CPU time the hypervisor gave other guests while this machine's CPUs wanted to run (all CPUs, s)."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 class _Sampler(threading.Thread):
-    """Peak RSS and latest CPU time of each child, from /proc, every 0.5 s."""
+    """Peak RSS and latest CPU time of each child, from /proc, every 0.5 s; and the host's steal time."""
 
     def __init__(self):
         super().__init__(daemon=True)
@@ -276,9 +285,14 @@ class _Sampler(threading.Thread):
         self.cpu: dict[str, float] = {}
         self.stop = threading.Event()
         self.tick = os.sysconf("SC_CLK_TCK")
+        self.steal0 = self.steal_last = _steal_s()
+        self.steal_worst = 0.0  # the most steal time in one 0.5 s sample (all CPUs)
 
     def run(self):
         while not self.stop.wait(0.5):
+            steal = _steal_s()
+            self.steal_worst = max(self.steal_worst, steal - self.steal_last)
+            self.steal_last = steal
             for name, pid in list(self.pids.items()):
                 try:
                     st = Path(f"/proc/{pid}/status").read_text()
@@ -335,6 +349,7 @@ def runtime_realtime(path: Path, steps: int) -> dict:
         "launcher_rss_mb": sampler.rss.get("launcher+router"),
         "messages_per_step": s["messages_per_step"], "deliveries_per_step": s["deliveries_per_step"],
         "arcs": s["arcs"], "n": s["n_avs"],
+        "steal_s": sampler.steal_last - sampler.steal0, "steal_worst_half_s": sampler.steal_worst,
     }
 
 
@@ -412,6 +427,8 @@ def main(argv=None) -> int:
               f"RSS {r['launcher_rss_mb']} MB")
         print(f"  messages per step {r['messages_per_step']:.2f} (n = {r['n']}), deliveries per step "
               f"{r['deliveries_per_step']:.2f} (arcs = {r['arcs']})")
+        print(f"  host steal time (CPU the hypervisor gave other guests, /proc/stat): {r['steal_s']:.2f} s in the run, "
+              f"at most {r['steal_worst_half_s']:.2f} s in one 0.5 s sample ({os.cpu_count()} CPUs)")
         out["realtime"] = r
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
