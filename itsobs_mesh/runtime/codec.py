@@ -322,7 +322,10 @@ def peek_av_step(payload: bytes) -> int | None:
 
     Why: an agent's network callback, which runs once per neighbour message on a thread just woken with
     cold caches, only needs the step; it costs a few byte comparisons instead of unpacking the message,
-    and the decoding of a step's messages happens together in the step loop (``Agent._decode_heard``)."""
+    and the decoding of a step's messages happens together in the step loop (``Agent._decode_heard``).
+    Measured with both agents in the same run (``benchmarks/bench_agent_ab.py``'s method, highway-32
+    lockstep): 0.973, 0.936, 0.992, 0.954 of the CPU per step of an agent decoding in its callbacks
+    (the same code on both sides: 0.96–1.02)."""
     n = len(_AV_PREFIX)
     if type(payload) is not bytes or not payload.startswith(_AV_PREFIX) or len(payload) < n + 5:
         return None

@@ -332,7 +332,10 @@ class WorldProcess:
         # readings carry the preparation time plus at most one step
         now = time.time()
         seq = self.faults.timeline.seq
-        return k, x, truth, readings, now, seq, self._encode_sensors(k, readings, now, seq)
+        # whom this tick will name: a guess now (those the current tick names — a dead or paused AV stays
+        # skipped, and its tick need not be encoded again at every step), checked when it is published
+        skipped = self._skipped(k - 1)
+        return k, x, truth, readings, now, seq, skipped, self._encode_sensors(k, readings, now, seq, skipped)
 
     def _encode_sensors(self, k: int, readings: dict, now: float, seq: int,
                         skipped: tuple[str, ...] = ()) -> dict[str, bytes]:
@@ -354,10 +357,10 @@ class WorldProcess:
             return tuple(a for a in self.ids if self.latest[a] < k - 1)
 
     def _publish(self, prepared, sensor_pubs, truth_pub) -> None:
-        k, x, truth, readings, now, seq, sensors = prepared
+        k, x, truth, readings, now, seq, guess, sensors = prepared
         skipped = self._skipped(k)
-        if self.faults.timeline.seq != seq or skipped:  # re-encoded, rarely: a fault announced since (the
-            # ticks name it, agents wait for it), or AVs the world went on without
+        if self.faults.timeline.seq != seq or skipped != guess:  # re-encoded, rarely: a fault announced
+            # since (the ticks name it, agents wait for it), or others skipped than guessed
             sensors = self._encode_sensors(k, readings, now, self.faults.timeline.seq, skipped)
         self.truth[k] = x
         truth_pub.put(truth)

@@ -30,6 +30,10 @@ def test_a_lockstep_tick_names_the_avs_the_world_went_on_without(load):
     assert {r.step for r in ticks.values()} == {2} and all(r.skipped == ("b",) for r in ticks.values())
     wp.latest.update(a=2, b=2, c=2, d=2)
     assert all(r.skipped == () for r in _publish_step(wp).values())
+    for k in (4, 5, 6):  # b stops for good (killed): every tick names it, as guessed when it was prepared
+        wp.latest.update(a=k - 1, c=k - 1, d=k - 1)
+        ticks = _publish_step(wp)
+        assert all(r.step == k and r.skipped == ("b",) for r in ticks.values())
 
 
 def test_realtime_ticks_name_nobody(load):
