@@ -236,8 +236,9 @@ class Agent:
         faults = self.faults
         present = self.live.present("av")
         silent = faults.state_at(step).silent if isinstance(faults, rfaults.FaultTimeline) else ()
+        skipped = self._skipped_by_world(step)
         return [j for j in self.in_nbrs if j not in got and j in present and j not in silent
-                and self._appeared.get(j, 0.0) <= self._t_tick and j not in self._skipped_by_world(step)]
+                and self._appeared.get(j, 0.0) <= self._t_tick and j not in skipped]
 
     def _skipped_by_world(self, step: int) -> tuple[str, ...]:
         """The AVs whose message of ``step`` the world went on without, as the tick of step + 1 names them
