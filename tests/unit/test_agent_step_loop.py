@@ -1,0 +1,148 @@
+"""The agent's step loop in-process, driven through its Zenoh callbacks with fake samples (no Zenoh):
+lockstep waiting, giving up, and skipping ahead when the world went on without it."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from itsobs_mesh.design import simple_design
+from itsobs_mesh.runtime import agent as A
+from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime.keys import Keys
+
+STEPS = 50
+
+
+class _Live:
+    def __init__(self, ids):
+        self.ids = set(ids)
+
+    def present(self, role):
+        return set(self.ids) if role == "av" else set()
+
+    def is_alive(self, role, ident):
+        return True
+
+
+class _Payload:
+    def __init__(self, b: bytes):
+        self.b = b
+
+    def to_bytes(self) -> bytes:
+        return self.b
+
+
+class _Sample:
+    def __init__(self, key: str, b: bytes):
+        self.key_expr, self.payload = key, _Payload(b)
+
+
+class _Pub:
+    def __init__(self):
+        self.steps: list[int] = []
+
+    def put(self, b: bytes) -> None:
+        self.steps.append(codec.decode_av_message(b).step)
+
+
+class _Driver:
+    """Agent c of fig1 (hears a, b, d) with its step loop on a thread of its own."""
+
+    def __init__(self, scn, stall_timeout: float):
+        params = simple_design(scn).params(scn)
+        self.ag = A.Agent(A.AgentSetup.from_scenario(scn, params), "c", Keys("t"), stall_timeout=stall_timeout)
+        self.ag.prepare()
+        self.ag.live = _Live(scn.av_ids)
+        self.pub = _Pub()
+        self.dim = self.ag.dim
+        self.thread = threading.Thread(target=self.ag._loop, args=(None, self.pub), daemon=True)
+        self.thread.start()
+
+    def tick(self, step: int) -> None:
+        self.ag._on_sensor(_Sample(self.ag.keys.sensor("c"), codec.encode_sensor(codec.SensorReading(step, "c", STEPS))))
+
+    def msg(self, step: int, *senders: str) -> None:
+        for j in senders:
+            b = codec.encode_av_message(codec.AvMessage(step, j, np.zeros(self.dim)))
+            self.ag._on_msg(_Sample(self.ag.keys.msg(j), b))
+
+    def until(self, what, timeout: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not what():
+            assert time.monotonic() < deadline, "the step loop did not get there"
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        self.ag.stop.set()
+        with self.ag.inbox.cond:
+            self.ag.inbox.cond.notify_all()
+        self.thread.join(5.0)
+        assert not self.thread.is_alive()
+
+
+@pytest.fixture
+def driver(load):
+    made = []
+
+    def make(stall_timeout: float = 10.0) -> _Driver:
+        made.append(_Driver(load("paper-fig1"), stall_timeout))
+        return made[-1]
+
+    yield make
+    for d in made:
+        d.close()
+
+
+def test_a_step_waits_for_every_live_neighbour(driver):
+    d = driver()
+    d.tick(1)
+    d.msg(1, "a", "b")
+    time.sleep(0.2)
+    assert d.ag.k == 0  # d's message of step 1 is awaited
+    d.msg(1, "d")
+    d.until(lambda: d.ag.k == 1)
+    assert d.pub.steps == [1] and d.ag.counters.deadline_misses == 0 and d.ag.counters.received == 3
+
+
+def test_a_silent_neighbour_is_given_up_on_after_the_stall_timeout(driver):
+    d = driver(stall_timeout=0.3)
+    d.tick(1)
+    d.msg(1, "a", "b")
+    d.until(lambda: d.ag.k == 1)
+    c = d.ag.counters
+    assert (c.stalls, c.deadline_misses, d.ag.missed_last) == (1, 1, ("d",))
+
+
+def test_when_the_world_went_on_without_it_the_av_skips_to_the_newest_tick(driver):
+    d = driver()
+    d.tick(1)
+    d.msg(1, "a", "b", "d")
+    d.until(lambda: d.ag.k == 1)
+    d.tick(2)
+    d.msg(2, "a", "b")
+    d.until(lambda: d.pub.steps == [1, 2])  # c is in step 2, waiting for d
+    d.tick(4)  # d's message never comes, and the world is two ticks on: it went on without c
+    d.until(lambda: d.pub.steps == [1, 2, 4])  # step 3 skipped, its tick never came
+    d.msg(4, "a", "b", "d")
+    d.until(lambda: d.ag.k == 4)
+    c = d.ag.counters
+    assert d.pub.steps == [1, 2, 4]
+    # d missed at step 2 and all three in step 3: misses, not stalls (nobody waited --stall-timeout)
+    assert (c.stalls, c.deadline_misses) == (0, 1 + 3)
+
+
+def test_a_neighbour_the_next_tick_names_as_skipped_is_not_waited_for(driver):
+    d = driver()
+    d.tick(1)
+    d.msg(1, "a", "b")
+    time.sleep(0.1)
+    assert d.ag.k == 0
+    d.ag._on_sensor(_Sample(d.ag.keys.sensor("c"), codec.encode_sensor(
+        codec.SensorReading(2, "c", STEPS, skipped=("d",)))))  # the world went on without d's step 1
+    d.until(lambda: d.ag.k == 1)
+    c = d.ag.counters
+    assert (c.stalls, c.deadline_misses, c.skipped_gone) == (0, 0, 1)
