@@ -352,7 +352,7 @@ class WorldProcess:
         if self.mode != "lockstep" or k <= 1:
             return ()
         # the gone and the silent too: an AV's view of who is present, or of a fault's step, can differ
-        # from the world's (measured: with only present, not silent ones named, 1 run in 8 still stalled)
+        # from the world's
         with self.cond:
             return tuple(a for a in self.ids if self.latest[a] < k - 1)
 
