@@ -476,27 +476,35 @@ class Agent:
                 s.undeclare()
 
     def _wait_sensor(self, step: int) -> codec.SensorReading | None:
+        """The tick of ``step``; None when stopping, or when the step loop is to skip ahead (``_skip_to``)."""
         cond = self.inbox.cond
         with cond:
-            sensors = self.inbox.sensors
             while not self.stop.is_set():
-                newest = max(sensors, default=0)
-                if newest > step and sensors[newest].deadline_ms == 0:
-                    # lockstep: a tick past this step means the world went on without us (we were paused
-                    # or cut off, or join a running run): skip to its current step, the newest tick
-                    # (measured: a resumed AV that took its ticks in turn spent seconds on thousands of
-                    # stale steps, each message an error at its neighbours, who waited for it meanwhile)
+                if self._skip_to(step) is not None:
                     return None
-                r = sensors.pop(step, None)
+                r = self.inbox.sensors.pop(step, None)
                 if r is not None:
                     return r
-                if newest > step:
-                    # realtime: we fell behind the world's clock, or join a running run: skip to the
-                    # oldest tick we still have (the step loop does not wait for neighbours in a step
-                    # whose next tick is here)
-                    return None
                 cond.wait(0.2)
         return None
+
+    def _skip_to(self, step: int) -> int | None:
+        """The tick the step loop jumps to instead of the one of ``step``, if any (under ``inbox.cond``).
+
+        Lockstep: a tick past ``step`` means the world went on without us (we were paused or cut off, or
+        join a running run): skip to its current step, the newest tick (measured: a resumed AV that took
+        its ticks in turn spent seconds on thousands of stale steps, each message an error at its
+        neighbours, who waited for it meanwhile).  Realtime: only when the tick of ``step`` is missing (we
+        fell behind the world's clock, or join a running run), to the oldest tick we still have (the step
+        loop does not wait for neighbours in a step whose next tick is here)."""
+        sensors = self.inbox.sensors
+        later = [s for s in sensors if s > step]
+        if not later:
+            return None
+        newest = max(later)
+        if sensors[newest].deadline_ms == 0:
+            return newest
+        return None if step in sensors else min(later)
 
     def _decode_heard(self, step: int) -> dict[str, codec.AvMessage]:
         """Decode the messages of ``step`` filed since the last call (under ``inbox.cond``): a sender's first
@@ -557,12 +565,12 @@ class Agent:
             if reading is None:
                 if self.stop.is_set():
                     break
-                with cond:  # catch-up, keeping our estimate: to the newest tick (lockstep), the oldest (realtime)
-                    sensors = self.inbox.sensors
-                    newest = max(sensors)
-                    nxt = newest if sensors[newest].deadline_ms == 0 else min(s for s in sensors if s > step)
-                    for s in [s for s in sensors if s < nxt]:
-                        del sensors[s]
+                with cond:  # catch-up, keeping our estimate
+                    nxt = self._skip_to(step)
+                    if nxt is None:  # realtime: the tick of this step came after all
+                        continue
+                    for s in [s for s in self.inbox.sensors if s < nxt]:
+                        del self.inbox.sensors[s]
                     skipped = nxt - step
                     self.k = nxt - 1
                     for s in [s for s in self.inbox.msgs if s <= self.k]:
@@ -621,8 +629,7 @@ class Agent:
                 self._awaited = None
                 if self.stop.is_set():
                     break
-                got = self._decode_heard(step)
-                self.inbox.msgs.pop(step, None)
+                self.inbox.msgs.pop(step, None)  # ``got`` holds its decoded messages (the wait's last look)
                 # the neighbours still awaited when the wait ended are the ones missed (the others not heard
                 # are gone, silent, rejoined mid-step or skipped by the world: not waited for)
                 unheard = set(self._waiting(step, got)) if len(got) < len(self.in_nbrs) else ()

@@ -377,8 +377,11 @@ def encode_truth(t: Truth) -> bytes:
     return _pack("truth", {"k": t.step, "x": pack_array(t.x)})
 
 
+_TRUTH_FIELDS = frozenset({"k", "x"})
+
+
 def decode_truth(payload: bytes, *, dim: int | None = None) -> Truth:
-    o = _unpack(payload, "truth", frozenset({"k", "x"}))
+    o = _unpack(payload, "truth", _TRUTH_FIELDS)
     return Truth(_int(o, "k", 0), _unpack_array(o["x"], "truth", (dim,)))
 
 
@@ -390,8 +393,11 @@ def encode_progress(p: Progress) -> bytes:
                               "mse": float(p.worst_mse), "done": bool(p.done)})
 
 
+_PROGRESS_FIELDS = frozenset({"k", "n", "live", "mse", "done"})
+
+
 def decode_progress(payload: bytes) -> Progress:
-    o = _unpack(payload, "progress", frozenset({"k", "n", "live", "mse", "done"}))
+    o = _unpack(payload, "progress", _PROGRESS_FIELDS)
     live = o["live"]
     if not isinstance(live, list) or not all(isinstance(a, str) for a in live):
         raise CodecError("live: expected a list of AV ids")
@@ -410,8 +416,11 @@ def encode_control(c: Control) -> bytes:
     return _pack("ctl", {"cmd": c.command, "args": dict(c.args)})
 
 
+_CONTROL_FIELDS = frozenset({"cmd", "args"})
+
+
 def decode_control(payload: bytes) -> Control:
-    o = _unpack(payload, "ctl", frozenset({"cmd", "args"}))
+    o = _unpack(payload, "ctl", _CONTROL_FIELDS)
     if not isinstance(o["args"], dict):
         raise CodecError("args: expected a map")
     return Control(_str(o, "cmd"), o["args"])
