@@ -3,6 +3,7 @@
     python benchmarks/bench_runtime.py                 # everything (several minutes on 2 cores)
     python benchmarks/bench_runtime.py --only lockstep --reps 2
     python benchmarks/bench_runtime.py --only realtime --rt-steps 1200
+    python benchmarks/bench_runtime.py --only budget --reps 3    # why the lockstep ratio is what it is
 
 *Lockstep*: ``run_scenario(mode="lockstep")`` of the 4-, 16- and 32-AV scenarios, next to a *bare
 round* measured in the same invocation: the same processes (a hub, a world, one per AV) on the same
@@ -17,6 +18,15 @@ shared; the best is the least disturbed).
 *Realtime*: 32 AVs (highway-32) at dt = 0.05 s for ``--rt-steps`` steps: deadline misses (and the
 first and last step each AV missed at: a start-up transient or a burst mid-run), the world's overruns,
 each agent's peak RSS and CPU time (sampled from /proc).
+
+*Budget* (``--only budget``, not in the default run): where the lockstep ratio goes.  Both the bare round
+and the runtime are CPU-bound on 2 cores, so their steps/s follow their CPU per step (every process's, the
+router's included, read from /proc over the steady middle of alternating runs).  Next to them, the work a
+run must do per step (the world's and every AV's codec and math, ``hot_work``) timed in one thread: in a
+tight loop, and in bursts each after a 0.5 ms wait, as in a run, where each process works a fraction of a
+millisecond between waits while others run.  ``bare / (bare + work)`` bounds the ratio for a runtime whose
+plumbing cost no more than the bare round's: the target 0.7 needs the runtime's extra CPU per step within
+0.43 x the bare round's.
 
 *Messages*: measured messages per step (world-side count) and deliveries per step (sum of what the
 agents accepted) beside the paper's Table 1 (links × communication rate per step).
@@ -40,6 +50,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 SCENARIOS = {"paper-fig1": 1000, "platoon-16": 400, "highway-32": 200}  # name -> lockstep steps
+# --only budget: (bare, runtime) steps for runs of ~5-10 s each on 2 cores (CPU is read over their middle)
+BUDGET_STEPS = {"paper-fig1": (6000, 3000), "platoon-16": (1500, 800), "highway-32": (700, 350)}
+BURST_GAP_S = 0.0005  # --only budget: the wait before each process's burst of work in the bursty hot loop
 
 
 # ----------------------------------------------------------------------------- bare processes
@@ -153,7 +166,7 @@ def _bare_world(a) -> int:
                         print(json.dumps({"error": f"stalled at step {k}"}), flush=True)
                         return 1
         wall = time.monotonic() - t0
-        print(json.dumps({"steps": a.steps, "wall_s": wall, "steps_per_s": a.steps / wall}), flush=True)
+        print(json.dumps({"steps": a.steps, "wall_s": wall, "steps_per_s": a.steps / wall, "t0_mono": t0}), flush=True)
         s.put(keys.ctl("stop"), b"stop")
         time.sleep(0.2)
         tok.undeclare()
@@ -202,7 +215,7 @@ def message_sizes(scn, params):
     return msg, sensor, truth
 
 
-def bare_round(path: Path, steps: int, topology: str = "router") -> dict:
+def bare_round(path: Path, steps: int, topology: str = "router", cpu: "_CpuSeries | None" = None) -> dict:
     import zenoh
 
     from itsobs_mesh.design import simple_design
@@ -244,6 +257,8 @@ def bare_round(path: Path, steps: int, topology: str = "router") -> dict:
             for i, a in enumerate(ids, start=2):
                 children.spawn(f"av-{a}", [*me, "--bare-role", "agent", "--run", run, "--id", a, "--ins", ",".join(ins[a]),
                                            "--outs", ",".join(outs[a]), "--size", str(msg[a]), *net(i)])
+            if cpu is not None:
+                cpu.watch({c.name: c.proc.pid for c in children.items})
             world.proc.wait(timeout=120 + steps)
             children.wait_all(10.0)
         finally:
@@ -256,14 +271,181 @@ def bare_round(path: Path, steps: int, topology: str = "router") -> dict:
 
 # ----------------------------------------------------------------------------- measurements
 
-def runtime_lockstep(path: Path, steps: int, topology: str = "router") -> dict:
+def runtime_lockstep(path: Path, steps: int, topology: str = "router", cpu: "_CpuSeries | None" = None) -> dict:
     from itsobs_mesh.design import simple_design
     from itsobs_mesh.runtime.launcher import run_scenario
     from itsobs_mesh.scenario import load_scenario
 
     scn = load_scenario(path)
-    res = run_scenario(path, steps=steps, design=simple_design(scn), run_timeout=60 + steps, topology=topology)
-    return res.summary
+    started = {}
+
+    def ready(info):
+        if cpu is not None:
+            cpu.watch({n: pid for n, pid in info["pids"].items()})
+        started["t0"] = time.monotonic()  # ctl/start follows: the world's clock starts within ~0.1 s
+
+    res = run_scenario(path, steps=steps, design=simple_design(scn), run_timeout=60 + steps, topology=topology,
+                       on_ready=ready)
+    return {**res.summary, "t0_mono": started.get("t0")}
+
+
+class _CpuSeries(threading.Thread):
+    """CPU time of a run's processes (the children, and this process: it hosts the router), sampled from /proc
+    every 0.1 s, for the CPU each process spends per step in the steady part of a run."""
+
+    def __init__(self):
+        super().__init__(daemon=True)
+        self.pids: dict[str, int] = {"router": os.getpid()}
+        self.samples: list[tuple[float, dict[str, float]]] = []
+        self.halt = threading.Event()
+        self.tick = os.sysconf("SC_CLK_TCK")
+
+    def watch(self, pids: dict[str, int]) -> None:
+        self.pids.update(pids)
+
+    def run(self):
+        while not self.halt.wait(0.1):
+            now, cpu = time.monotonic(), {}
+            for name, pid in list(self.pids.items()):
+                try:
+                    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    cpu[name] = (int(f[11]) + int(f[12])) / self.tick
+                except (OSError, IndexError, ValueError):
+                    pass
+            self.samples.append((now, cpu))
+
+    def per_step(self, t0: float, wall: float, steps: int) -> dict[str, float]:
+        """ms of CPU per step of each process over the middle of the run (20 %..85 % of its wall time: no
+        start-up, no shutdown), from the samples that bracket that window."""
+        lo, hi = t0 + 0.2 * wall, t0 + 0.85 * wall
+        inside = [(t, c) for t, c in self.samples if lo <= t <= hi]
+        if len(inside) < 2:
+            return {}
+        (ta, a), (tb, b) = inside[0], inside[-1]
+        rate = steps / wall  # steps per second of the whole run (steady: start-up is not in wall)
+        return {n: 1000 * (b[n] - a[n]) / (tb - ta) / rate for n in b if n in a}
+
+
+def hot_work(path: Path, steps: int, gap_s: float = 0.0) -> dict:
+    """The per-step work of a run done in one process, one thread, in a tight loop (warm caches, no Zenoh, no
+    threads, no step loop): the world's step, its ticks and truth encoded, the AVs' messages decoded as the
+    world does; each AV's tick decoded, its message encoded, its neighbours' messages decoded, the gate and
+    the posterior.  A floor: a real run does all of this and its plumbing, in 2 + n processes.
+
+    With ``gap_s`` > 0 each process's part of a step (the world's tick, an AV's publishing, the world's
+    recording, an AV's update) is one burst after a wait of ``gap_s``, as in a run, where every process
+    waits between its bursts and others run meanwhile; the waits are not timed, only the work after them."""
+    from itsobs_mesh.design import simple_design
+    from itsobs_mesh.runtime import codec
+    from itsobs_mesh.runtime.agent import Agent, AgentSetup
+    from itsobs_mesh.runtime.keys import Keys
+    from itsobs_mesh.scenario import load_scenario
+    from itsobs_mesh.world import World
+
+    scn = load_scenario(path)
+    params = simple_design(scn).params(scn)
+    setup = AgentSetup.from_scenario(scn, params)
+    agents = {a: Agent(setup, a, Keys("hot")) for a in scn.av_ids}
+    for ag in agents.values():
+        ag.prepare()
+    world = World(scn, scn.seed)
+    spent = {"world": 0.0, "agents": 0.0}
+
+    def burst(who, work):
+        """One process's burst of work, timed (after a wait of ``gap_s``, untimed)."""
+        if gap_s > 0:
+            time.sleep(gap_s)
+        t = time.process_time()
+        out = work()
+        spent[who] += time.process_time() - t
+        return out
+
+    def tick(k, total):
+        _, x, readings = world.step()
+        codec.encode_truth(codec.Truth(k, x))
+        return readings, {a: codec.encode_sensor(codec.SensorReading(k, a, total, readings.get(a), 0.0, 0.0, -1))
+                          for a in scn.av_ids}
+
+    def publish(k, ag, tick_payload):
+        r = codec.decode_sensor(tick_payload, av=ag.me, dim=ag.dim, cache=ag._own_matrices)
+        return r.measurement, codec.encode_av_message(codec.AvMessage(k, ag.me, ag.est, r.measurement, 0.0))
+
+    def record(msgs):
+        for a, b in msgs.items():
+            codec.decode_av_message(b, sender=a, dim=world.x.size, measurement=False)
+
+    def update(ag, own, msgs):
+        est, meas = {ag.i: ag.est}, {}
+        if own is not None:
+            meas[ag.i] = own
+        for j in ag.in_nbrs:
+            codec.peek_av_step(msgs[j])
+            m = codec.decode_av_message(msgs[j], sender=j, dim=ag.dim, cache=ag._matrices)
+            est[ag._index[j]] = m.estimate
+            if m.measurement is not None:
+                meas[ag._index[j]] = m.measurement
+        est, _ = ag.gate.filter(params.A, ag.i, est, meas)
+        ag.est = ag.plans.posterior(est, meas)
+
+    warm = steps // 5  # not counted: the first steps fill the caches (gate scales, plans, matrix records)
+    for k in range(1, warm + steps + 1):
+        if k == warm + 1:
+            spent.update(world=0.0, agents=0.0)
+        _, ticks = burst("world", lambda: tick(k, warm + steps))
+        sent = {a: burst("agents", lambda ag=ag: publish(k, ag, ticks[ag.me])) for a, ag in agents.items()}
+        msgs = {a: b for a, (_, b) in sent.items()}
+        burst("world", lambda: record(msgs))
+        for a, ag in agents.items():
+            burst("agents", lambda ag=ag: update(ag, sent[ag.me][0], msgs))
+    t_world, t_agents = spent["world"], spent["agents"]
+    return {"world_ms": 1000 * t_world / steps, "agents_ms": 1000 * t_agents / steps,
+            "agent_ms": 1000 * t_agents / steps / len(agents)}
+
+
+def cpu_budget(path: Path, bare_steps: int, rt_steps: int, reps: int, topology: str) -> dict:
+    """Where the runtime's CPU goes next to the bare round's, in the same invocation: each process's CPU per
+    step in the steady part of alternating bare and runtime runs (the median of ``reps`` runs each), and the
+    hot-loop floor of the work.  Both are CPU-bound on 2 cores, so steps/s follows CPU per step: the ratio
+    could reach at most bare / (bare + floor) even if the runtime's work ran as in the hot loop and its
+    plumbing cost what the bare round's does."""
+    import statistics
+
+    runs = {"bare": [], "runtime": []}
+    for _ in range(reps):
+        for kind in ("bare", "runtime"):
+            cpu = _CpuSeries()
+            cpu.start()
+            try:
+                if kind == "bare":
+                    out = bare_round(path, bare_steps, topology, cpu)
+                else:
+                    out = runtime_lockstep(path, rt_steps, topology, cpu)
+            finally:
+                cpu.halt.set()
+                cpu.join()
+            if "steps_per_s" not in out or out.get("t0_mono") is None:
+                continue
+            per = cpu.per_step(out["t0_mono"], out["wall_s"], out["steps"])
+            if per:
+                runs[kind].append((out["steps_per_s"], per))
+    res = {}
+    for kind, rs in runs.items():
+        if not rs:
+            return {"error": f"no {kind} run gave CPU samples"}
+        med = lambda xs: statistics.median(xs)  # noqa: E731
+        names = set.intersection(*(set(p) for _, p in rs))
+        per = {n: med([p[n] for _, p in rs]) for n in names}
+        avs = [v for n, v in per.items() if n not in ("world", "router")]
+        res[kind] = {"steps_per_s": med([s for s, _ in rs]), "total_ms": sum(per.values()),
+                     "agent_ms": sum(avs) / len(avs), "world_ms": per.get("world", float("nan")),
+                     "router_ms": per.get("router", float("nan")), "runs": len(rs)}
+    res["hot"] = hot_work(path, max(200, rt_steps))
+    res["bursts"] = hot_work(path, max(100, rt_steps // 3), BURST_GAP_S)
+    bare = res["bare"]["total_ms"]
+    for kind in ("hot", "bursts"):
+        res[kind]["total_ms"] = res[kind]["world_ms"] + res[kind]["agents_ms"]
+        res[kind]["bound"] = bare / (bare + res[kind]["total_ms"])
+    return res
 
 
 def _steal_s() -> float:
@@ -366,7 +548,8 @@ def main(argv=None) -> int:
     if argv and argv[0] == "--bare-role":
         return _role_main(argv[1:])
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", choices=("lockstep", "realtime"))
+    p.add_argument("--only", choices=("lockstep", "realtime", "budget"),
+                   help="one section (budget is not in the default run: it is a diagnosis of the lockstep ratio)")
     p.add_argument("--reps", type=int, default=2)
     p.add_argument("--scale", type=float, default=1.0, help="multiply the lockstep step counts")
     p.add_argument("--rt-steps", type=int, default=1200)
@@ -405,6 +588,27 @@ def main(argv=None) -> int:
             out[name] = {"steps": steps, "runtime_steps_per_s": rt, "bare_steps_per_s": bare,
                          "ratio": best_r / best_b, "messages_per_step": last["messages_per_step"],
                          "deliveries_per_step": last["deliveries_per_step"], "arcs": last["arcs"]}
+    if a.only == "budget":
+        print(f"CPU budget ({a.topology}): ms of CPU per step, steady part of each run, median of {a.reps} "
+              f"alternating bare/runtime runs; hot = the same work in one thread (benchmarks/bench_runtime.py hot_work)")
+        for name, (bare_steps, rt_steps) in BUDGET_STEPS.items():
+            path = ROOT / "deploy" / "scenarios" / f"{name}.toml"
+            r = cpu_budget(path, int(bare_steps * a.scale), int(rt_steps * a.scale), a.reps, a.topology)
+            if "error" in r:
+                print(f"  {name}: {r['error']}")
+                continue
+            b, t = r["bare"], r["runtime"]
+            print(f"  {name:11s} bare    {b['steps_per_s']:7.1f} steps/s, CPU {b['total_ms']:6.2f} ms/step "
+                  f"(agent {b['agent_ms']:.3f}, world {b['world_ms']:.3f}, router {b['router_ms']:.3f})")
+            print(f"  {'':11s} runtime {t['steps_per_s']:7.1f} steps/s, CPU {t['total_ms']:6.2f} ms/step "
+                  f"(agent {t['agent_ms']:.3f}, world {t['world_ms']:.3f}, router {t['router_ms']:.3f}); "
+                  f"ratio {t['steps_per_s'] / b['steps_per_s']:.2f}, CPU ratio {b['total_ms'] / t['total_ms']:.2f}; "
+                  f"runtime - bare = {t['total_ms'] - b['total_ms']:.2f} ms/step")
+            for kind, what in (("hot", "work, hot loop   "), ("bursts", f"work in bursts ({1000 * BURST_GAP_S:g} ms waits)")):
+                h = r[kind]
+                print(f"  {'':11s} {what} {h['total_ms']:6.2f} ms/step (agent {h['agent_ms']:.3f}, world "
+                      f"{h['world_ms']:.3f}): ratio bound bare / (bare + work) = {h['bound']:.2f}")
+            out.setdefault("budget", {})[name] = r
     if a.only in (None, "realtime"):
         path = ROOT / "deploy" / "scenarios" / "highway-32.toml"
         print(f"Realtime: highway-32, dt = 0.05 s, {a.rt_steps} steps; load average before: {os.getloadavg()[0]:.1f}")
