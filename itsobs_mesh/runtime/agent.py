@@ -133,6 +133,7 @@ class Counters:
     received: int = 0  # valid neighbour messages accepted (deliveries to this AV)
     published: int = 0
     not_delivered: int = 0  # heard but dropped by the fault state (link down, loss, delay)
+    fresh_heard: int = 0  # fresh messages of restarting neighbours: no estimate of the step before, not used
     wait_sensor_s: float = 0.0  # wall time spent waiting for the world's tick
     wait_nbrs_s: float = 0.0  # wall time spent waiting for neighbours' messages
     work_s: float = 0.0  # wall time spent publishing and computing in the step loop
@@ -640,7 +641,7 @@ class Agent:
             if reading.measurement is not None:
                 meas[self.i] = reading.measurement
             heard, missed = [], []
-            n_gone = n_undelivered = 0
+            n_gone = n_undelivered = n_fresh = 0
             # the fault state of this step, looked up once (a FaultTimeline's state, or a FaultState set directly)
             arcs = faults.state_at(step) if isinstance(faults, rfaults.FaultTimeline) else faults
             for j in self.in_nbrs:
@@ -650,6 +651,9 @@ class Agent:
                         missed.append(j)
                     else:
                         n_gone += 1
+                    continue
+                if m.fresh:  # it restarts from our estimates (as one the launcher announced: ArcFaults.fresh)
+                    n_fresh += 1
                     continue
                 if arcs is not None and not arcs.delivered((j, self.me), step, seed, self.deadline_ms_nominal):
                     n_undelivered += 1
@@ -669,8 +673,9 @@ class Agent:
                                         self.ids[jj], self.gate.flagged[jj])
                 self.est = self.plans.posterior(estimates, meas)
                 self.fresh = False
-            if fresh:  # its first message, now with an estimate (the others skip it at its restart step)
-                msg = codec.AvMessage(step, self.me, self._sent(step), reading.measurement, time.time())
+            if fresh:  # its message of this step, after the fact: marked, so that nobody takes its x̂_{k|k}
+                # (or, having heard nobody, its stale estimate) for x̂_{k-1|k-1}
+                msg = codec.AvMessage(step, self.me, self._sent(step), reading.measurement, time.time(), fresh=True)
                 pub.put(codec.encode_av_message(msg))
                 with self._lock:
                     self.counters.published += 1
@@ -686,6 +691,7 @@ class Agent:
                 self.absent_last = tuple(j for j in self.in_nbrs if j not in heard)
                 self.counters.skipped_gone += n_gone
                 self.counters.not_delivered += n_undelivered
+                self.counters.fresh_heard += n_fresh
                 if missed:
                     self.counters.note_misses(step, step)
                 if realtime:

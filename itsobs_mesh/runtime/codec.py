@@ -9,7 +9,8 @@ they never crash on them (see ``agent.py``).
 
 Message types (all frozen dataclasses):
 
-* :class:`AvMessage` — AV j's one message of step k: x̂_{j,k-1|k-1} and, if it senses, (y_{j,k}, C_j, R_j).
+* :class:`AvMessage` — AV j's one message of step k: x̂_{j,k-1|k-1} and, if it senses, (y_{j,k}, C_j, R_j)
+  (a *fresh* one — an AV restarting from its neighbours' estimates — carries no x̂_{j,k-1|k-1}).
 * :class:`SensorReading` — the world's step-k tick to AV j, with its measurement when it senses.
 * :class:`Truth` — the world's x_k (for the recorder; AVs never subscribe to it).
 * :class:`Progress` — the world's progress report (step, live AVs, worst MSE so far).
@@ -27,7 +28,9 @@ import numpy as np
 
 from itsobs_mesh.observer import Measurement
 
-SCHEMA_VERSION = 2  # 2: a sensor reading names the AVs the world went on without at the step before
+# 2: a sensor reading names the AVs the world went on without at the step before; 3: an AV message says
+# when it carries no estimate of the step before (``AvMessage.fresh``)
+SCHEMA_VERSION = 3
 MAX_PAYLOAD = 8 * 1024 * 1024  # bytes; a bigger payload is rejected before unpacking
 _F8 = np.dtype("<f8")
 _DTYPES = {"<f8": _F8}
@@ -47,6 +50,9 @@ class AvMessage:
     estimate: np.ndarray = field(repr=False)  # x̂_{sender, step-1 | step-1}, shape (dim,)
     measurement: Measurement | None = field(default=None, repr=False)  # y_{sender, step} with C, R
     sent_at: float = 0.0  # sender's wall clock (time.time()), for latency statistics only
+    # the sender had no estimate of step-1 (it restarts from its neighbours' estimates: restarted, joined a
+    # running run, or cut off for long): ``estimate`` is its x̂_{step|step}, and receivers use none of it
+    fresh: bool = False
 
 
 @dataclass(frozen=True)
@@ -283,10 +289,10 @@ def _str(obj: dict, name: str) -> str:
 
 def encode_av_message(m: AvMessage) -> bytes:
     return _pack("av", {"k": m.step, "s": m.sender, "x": pack_array(m.estimate),
-                        "m": _pack_measurement(m.measurement), "at": float(m.sent_at)})
+                        "m": _pack_measurement(m.measurement), "at": float(m.sent_at), "f": bool(m.fresh)})
 
 
-_AV_FIELDS = frozenset({"k", "s", "x", "m", "at"})
+_AV_FIELDS = frozenset({"k", "s", "x", "m", "at", "f"})
 
 
 def decode_av_message(payload: bytes, *, sender: str | None = None, dim: int | None = None,
@@ -303,7 +309,10 @@ def decode_av_message(payload: bytes, *, sender: str | None = None, dim: int | N
         raise CodecError(f"sender {who!r} does not match its key (AV {sender!r})")
     x = _unpack_array(o["x"], "estimate", (dim,))
     meas = _unpack_measurement(o["m"], x.shape[0], cache, who) if measurement else None
-    return AvMessage(step, who, x, meas, _float(o, "at"))
+    fresh = o["f"]
+    if type(fresh) is not bool:
+        raise CodecError(f"f: expected true or false, got {fresh!r}")
+    return AvMessage(step, who, x, meas, _float(o, "at"), fresh)
 
 
 def _av_prefix() -> bytes:

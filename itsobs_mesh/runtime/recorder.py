@@ -338,7 +338,7 @@ class RecorderProcess:
                 if av not in self.scenario.av_ids:
                     return self._bad(key, "not the key of a scenario AV")
                 m = codec.decode_av_message(payload, sender=av, dim=self.dim)
-                if m.step >= 1:
+                if m.step >= 1 and not m.fresh:  # a fresh message has no estimate of step - 1
                     rec.on_estimate(av, m.step - 1, m.estimate)
             elif what == "progress":
                 p = codec.decode_progress(payload)

@@ -121,8 +121,8 @@ class WorldProcess:
             self._bad(key, f"step {s} out of range for a {leaf} message of a {self.steps}-step run")
             return
         with self.cond:
-            if not (leaf == "msg" and self.faults.fresh_step(av, s)):  # a restarted AV's first message
-                self.est[s - 1, self.idx[av]] = m.estimate  # carries the estimate of step s, not s-1
+            if not (leaf == "msg" and (m.fresh or self.faults.fresh_step(av, s))):  # a restarting AV's first
+                self.est[s - 1, self.idx[av]] = m.estimate  # message carries the estimate of step s, not s-1
             if leaf == "msg":
                 self.per_step_msgs[s] += 1
                 self.latest[av] = max(self.latest[av], s)

@@ -44,9 +44,11 @@ class _Sample:
 class _Pub:
     def __init__(self):
         self.steps: list[int] = []
+        self.sent: list[codec.AvMessage] = []
 
     def put(self, b: bytes) -> None:
-        self.steps.append(codec.decode_av_message(b).step)
+        self.sent.append(codec.decode_av_message(b))
+        self.steps.append(self.sent[-1].step)
 
 
 class _Driver:
@@ -65,9 +67,9 @@ class _Driver:
     def tick(self, step: int) -> None:
         self.ag._on_sensor(_Sample(self.ag.keys.sensor("c"), codec.encode_sensor(codec.SensorReading(step, "c", STEPS))))
 
-    def msg(self, step: int, *senders: str) -> None:
+    def msg(self, step: int, *senders: str, value: float = 0.0, fresh: bool = False) -> None:
         for j in senders:
-            b = codec.encode_av_message(codec.AvMessage(step, j, np.zeros(self.dim)))
+            b = codec.encode_av_message(codec.AvMessage(step, j, np.full(self.dim, value), fresh=fresh))
             self.ag._on_msg(_Sample(self.ag.keys.msg(j), b))
 
     def until(self, what, timeout: float = 5.0) -> None:
@@ -146,3 +148,26 @@ def test_a_neighbour_the_next_tick_names_as_skipped_is_not_waited_for(driver):
     d.until(lambda: d.ag.k == 1)
     c = d.ag.counters
     assert (c.stalls, c.deadline_misses, c.skipped_gone) == (0, 0, 1)
+
+
+def test_a_fresh_neighbour_message_is_heard_but_not_used(driver):
+    """A neighbour restarting from its neighbours' estimates marks its message: its estimate is of this
+    step, not of the step before, and nobody may take it for that."""
+    d, ref = driver(), driver()
+    for x in (d, ref):
+        x.ag.fresh = True  # both start from their neighbours' estimates at step 1
+        x.tick(1)
+        x.msg(1, "a", "b", value=1.0)
+    d.msg(1, "d", value=50.0, fresh=True)
+    ref.msg(1, "d", value=50.0, fresh=False)
+    for x in (d, ref):
+        x.until(lambda x=x: x.ag.k == 1)
+    assert d.ag.counters.fresh_heard == 1 and ref.ag.counters.fresh_heard == 0
+    assert d.ag.heard_last == ("a", "b") and ref.ag.heard_last == ("a", "b", "d")
+    assert not np.allclose(d.ag.est, ref.ag.est)  # d's 50s went into ref's estimate only
+    # an AV fresh at a step publishes after it, marked; the step after, it is itself again
+    assert [m.fresh for m in d.pub.sent] == [True]
+    d.tick(2)
+    d.msg(2, "a", "b", "d", value=1.0)
+    d.until(lambda: d.ag.k == 2)
+    assert [(m.step, m.fresh) for m in d.pub.sent] == [(1, True), (2, False)]

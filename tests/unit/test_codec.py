@@ -43,6 +43,13 @@ def test_av_message_round_trip_is_bit_exact():
         assert getattr(out.measurement, f).tobytes() == getattr(m.measurement, f).tobytes()
 
 
+def test_av_message_fresh_flag_round_trips():
+    assert codec.decode_av_message(codec.encode_av_message(av_msg()), sender="a", dim=DIM).fresh is False
+    assert codec.decode_av_message(codec.encode_av_message(av_msg(fresh=True)), sender="a", dim=DIM).fresh is True
+    # the flag does not move the step where peek_av_step reads it
+    assert codec.peek_av_step(codec.encode_av_message(av_msg(step=300, fresh=True))) == 300
+
+
 def test_av_message_without_measurement():
     out = codec.decode_av_message(codec.encode_av_message(av_msg(measurement=None)), sender="a", dim=DIM)
     assert out.measurement is None
@@ -108,6 +115,8 @@ BAD = {
     "R not square": mutate(("m", "R", "s"), [2, 3]),
     "measurement fields": mutate(("m", "Q"), 1),
     "nan time": mutate(("at",), float("nan")),
+    "fresh not a bool": mutate(("f",), 1),
+    "fresh missing": mutate(("f",), KeyError),
 }
 
 
@@ -184,7 +193,7 @@ _VALUES = st.recursive(
 
 @settings(max_examples=300, deadline=None)
 @given(st.fixed_dictionaries({"v": st.just(codec.SCHEMA_VERSION), "t": st.just("av"), "k": _VALUES, "s": _VALUES,
-                              "x": _VALUES, "m": _VALUES, "at": _VALUES}))
+                              "x": _VALUES, "m": _VALUES, "at": _VALUES, "f": _VALUES}))
 def test_well_enveloped_random_fields_only_ever_raise_codec_error(obj):
     try:
         codec.decode_av_message(raw(obj), sender="a", dim=DIM)

@@ -116,3 +116,22 @@ def test_bad_fault_commands_are_rejected_with_the_field():
         fault_from_control(codec.Control("kill", {"at": 3, "av": "zz"}), sc)
     f = fault_from_control(codec.Control("link-down", {"at": 7, "link": ["b", "c"]}), sc)
     assert (f.at, f.kind, f.link, f.describe()) == (7, "link-down", ("b", "c"), "link-down b<->c")
+
+
+def test_the_recorder_process_does_not_take_a_fresh_message_for_the_estimate_of_the_step_before():
+    from itsobs_mesh.runtime.keys import Keys
+    from itsobs_mesh.runtime.recorder import RecorderProcess
+
+    sc = load_scenario(ROOT / "deploy" / "scenarios" / "paper-fig1.toml")
+    rp = RecorderProcess(sc, Keys("t"), "unused.rrd")
+    got = []
+
+    class _Rec:
+        def on_estimate(self, av, step, x):
+            got.append((av, step))
+
+    rp.recorder = _Rec()
+    for av, fresh in (("a", False), ("b", True)):
+        m = codec.AvMessage(4, av, np.zeros(rp.dim), fresh=fresh)
+        rp._dispatch("msg", rp.keys.msg(av), codec.encode_av_message(m))
+    assert got == [("a", 3)]  # b restarts: its message of step 4 carries x̂_{4|4}, no x̂_{3|3}

@@ -40,3 +40,16 @@ def test_realtime_ticks_name_nobody(load):
     wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", steps=10)
     _publish_step(wp)
     assert all(r.skipped == () for r in _publish_step(wp).values())  # its AVs never wait past the next tick
+
+
+def test_the_world_does_not_score_a_fresh_message_as_the_estimate_of_the_step_before(load):
+    import numpy as np
+
+    wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="lockstep", steps=10)
+    dim = wp.dim
+    for av, fresh in (("a", False), ("b", True)):
+        m = codec.AvMessage(3, av, np.full(dim, 7.0), fresh=fresh)
+        wp._record(wp.keys.msg(av), "msg", codec.encode_av_message(m))
+    assert np.all(wp.est[2, wp.idx["a"]] == 7.0)
+    assert not np.any(wp.est[2, wp.idx["b"]] == 7.0)  # b restarts: its x̂_{3|3} is no x̂_{2|2}
+    assert wp.latest["b"] == 3 and wp.per_step_msgs[3] == 2  # but it is b's message of step 3 all the same
