@@ -11,8 +11,9 @@ Clock: *lockstep* — step k+1 is published once every AV whose liveliness token
 published its message of step k (an AV that vanishes is no longer waited for; a live one silent
 for ``--stall-timeout`` is given up on, logged), and tick k+1 names the AVs it went on without at step k
 (their neighbours stop waiting for them too).  *realtime* — step k is published at t0 + (k−1)·dt
-of wall-clock time whatever the AVs do; AVs wait for neighbours ``deadline_fraction``·dt at most and
-never past the next tick.
+of wall-clock time whatever the AVs do (a world that fell behind catches up with ticks ``CATCH_UP_GAP``·dt
+apart, not back to back); AVs wait for neighbours ``deadline_fraction``·dt at most and never past the next
+tick.
 
 Scorekeeping: it subscribes to ``av/*/msg`` and ``av/*/final`` (the estimates x̂_{j,k-1|k-1} ride
 on the step-k messages), so it knows every AV's MSE — it is the only process that holds both truth
@@ -30,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 import threading
@@ -53,6 +55,11 @@ log = logging.getLogger("itsobs_mesh.world")
 
 MODES = ("lockstep", "realtime")
 PROGRESS_PERIOD_S = 0.1
+# realtime: a world behind its clock (descheduled, a host stall) sends its late ticks at least this many dt
+# apart (see ``_steps``).  Measured, highway-32, 600 steps, the world stopped 5 times for 60 ms (SIGSTOP):
+# runs with deadline misses the stalls caused, 6 of 7 with the late ticks sent back to back, 3 of 7 with them
+# 0.5 dt apart (0.25 dt: 344 misses in a run with 100 ms stops, 0 with 0.5 dt)
+CATCH_UP_GAP = 0.5
 
 
 class WorldProcess:
@@ -377,20 +384,24 @@ class WorldProcess:
     def _steps(self, sensor_pubs, truth_pub) -> None:
         self.t_start = time.monotonic()
         dt = self.scenario.dt
+        last_tick = -math.inf
         nxt = self._prepare_step()
         for k in range(1, self.steps + 1):
             if self.stop.is_set():
                 return
             if self.mode == "realtime":
-                due = self.t_start + (k - 1) * dt
-                wait = due - time.monotonic()
-                if wait > 0:
-                    if self.stop.wait(wait):
-                        return
-                elif wait < -0.5 * dt:
+                nominal = self.t_start + (k - 1) * dt
+                # a late world catches up, but no faster than a tick every CATCH_UP_GAP·dt: the AVs end a
+                # step's wait for their neighbours at the next tick, so ticks sent back to back would make
+                # every AV miss every neighbour
+                wait = max(nominal, last_tick + CATCH_UP_GAP * dt) - time.monotonic()
+                if wait > 0 and self.stop.wait(wait):
+                    return
+                if time.monotonic() - nominal > 0.5 * dt:
                     self.overruns += 1
             if k in self.faults.schedule:  # executed by the launcher, announced before the tick
                 self.faults.apply_due(self.session, k)
+            last_tick = time.monotonic()
             self._publish(nxt, sensor_pubs, truth_pub)
             if k < self.steps:
                 nxt = self._prepare_step()

@@ -53,3 +53,32 @@ def test_the_world_does_not_score_a_fresh_message_as_the_estimate_of_the_step_be
     assert np.all(wp.est[2, wp.idx["a"]] == 7.0)
     assert not np.any(wp.est[2, wp.idx["b"]] == 7.0)  # b restarts: its x̂_{3|3} is no x̂_{2|2}
     assert wp.latest["b"] == 3 and wp.per_step_msgs[3] == 2  # but it is b's message of step 3 all the same
+
+
+def test_a_late_realtime_world_catches_up_without_sending_its_ticks_back_to_back(load):
+    """The AVs end a step's wait at the next tick: a world that fell behind its clock and sent the late
+    ticks back to back would make every AV miss every neighbour.  It sends them CATCH_UP_GAP·dt apart."""
+    import time
+
+    from itsobs_mesh.runtime import world as W
+
+    wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", steps=16)
+    dt = wp.scenario.dt
+    sent: dict[int, float] = {}
+    publish = wp._publish
+
+    def timed(prepared, sensor_pubs, truth_pub):
+        k = prepared[0]
+        sent[k] = time.monotonic()
+        publish(prepared, sensor_pubs, truth_pub)
+        if k == 3:
+            time.sleep(4 * dt)  # the world stalls after tick 3: ticks 4.. are due while it sleeps
+
+    wp._publish = timed
+    wp._steps({a: _Pub() for a in wp.ids}, _Pub())
+    gaps = [sent[k + 1] - sent[k] for k in range(1, 16)]
+    assert all(g >= W.CATCH_UP_GAP * dt - 0.002 for g in gaps), gaps
+    assert gaps[3] < 0.9 * dt  # it does catch up: ticks 5.. come sooner than every dt ...
+    behind = [sent[k] - (wp.t_start + (k - 1) * dt) for k in range(1, 17)]
+    assert behind[4] > 2 * dt and behind[-1] < 0.5 * dt  # ... until it is back on its clock
+    assert wp.overruns >= 3
