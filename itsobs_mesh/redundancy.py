@@ -1685,6 +1685,27 @@ def _split_off(
                     added.append(pair)
         return stuck, unchecked
 
+    def ends(mult: np.ndarray) -> list[int]:
+        """The AVs with s-arcs, once per arc, in DFS order."""
+        return sorted((v for v in np.flatnonzero(mult).tolist() for _ in range(int(mult[v]))), key=lambda v: pos[v])
+
+    def partner(pool: list[int], pair_of, admissible) -> int | None:
+        """The first end of ``pool``, scanned from its middle on, that forms an allowed, admissible link
+        ``pair_of(end)`` with the end being split (which heads its own list); at most ``max_tries``
+        distinct ends are tested."""
+        D = len(pool)
+        tried: set[int] = set()
+        for w in (pool[(D // 2 + t) % D] for t in range(D)):
+            u, v = pair_of(w)
+            if u == v or w in tried or not cands.ok(u, v):
+                continue
+            tried.add(w)
+            if len(tried) > max_tries:
+                return None
+            if admissible(u, v):
+                return w
+        return None
+
     def endgame_ok() -> bool:
         # below k remaining s-arcs the one-flow test would also count X = V; the final min-cut
         # verification checks these last splits instead (and repairs if needed)
@@ -1697,43 +1718,31 @@ def _split_off(
             v = min(range(n), key=lambda x: (len(g.out[x]), -pos[x]))
             ext.m_out[v] += 1
             ext.sync()
+        def admissible(u: int, v: int) -> bool:
+            # every X ⊇ {u, v} has d(X) ≥ k + 2 before the split (it loses 2); tested before touching
+            # the graph, truncated at k + 2
+            if int(ext.m_out.sum()) - 2 >= k:
+                return ext.flow({u: big(), v: big()}, {n: k + 2})[0] >= k + 2
+            return endgame_ok()
+
         while True:
-            units = sorted((v for v in np.flatnonzero(ext.m_out).tolist() for _ in range(int(ext.m_out[v]))),
-                           key=lambda v: pos[v])
+            units = ends(ext.m_out)
             if not units:
                 return finish([])
             u = units[0]
-            D = len(units)
-            rest = [units[(D // 2 + t) % D] for t in range(D)]
-            tried = set()
-            done = False
-            for v in rest:
-                if v == u or v in tried or not cands.ok(u, v):
-                    continue
-                tried.add(v)
-                if len(tried) > max_tries:
-                    break
-                # admissible iff every X ⊇ {u, v} has d(X) ≥ k + 2 before the split (it loses 2);
-                # tested before touching the graph, truncated at k + 2
-                if int(ext.m_out.sum()) - 2 >= k:
-                    val, _ = ext.flow({u: big(), v: big()}, {n: k + 2})
-                    ok = val >= k + 2
-                else:
-                    ok = endgame_ok()
-                if ok:
-                    ext.m_out[u] -= 1
-                    ext.m_out[v] -= 1
-                    ext.add_link(u, v)
-                    added.append((u, v))
-                    if verified is not None and int(ext.m_out.sum()) >= k:
-                        verified.add((u, v))
-                    done = True
-                    break
-            if not done:
+            v = partner(units, lambda v: (u, v), admissible)
+            if v is None:
                 ext.m_out[u] -= 1
                 ext.sync()
                 stuck += 1
                 pending.append(u)
+                continue
+            ext.m_out[u] -= 1
+            ext.m_out[v] -= 1
+            ext.add_link(u, v)
+            added.append((u, v))
+            if verified is not None and int(ext.m_out.sum()) >= k:
+                verified.add((u, v))
     # directed: balance ρ(s) = δ(s), then split (u -> s, s -> v) into u -> v
     diff = int(ext.m_out.sum() - ext.m_in.sum())
     if diff:
@@ -1744,47 +1753,33 @@ def _split_off(
         for t in range(abs(diff)):
             arr[pool[t % n]] += 1
         ext.sync()
+    def admissible_arc(u: int, v: int) -> bool:
+        # every X ⊇ {u, v} has ρ(X), δ(X) ≥ k + 1 before the split (both lose 1)
+        if int(ext.m_out.sum()) - 1 >= k and int(ext.m_in.sum()) - 1 >= k:
+            return (ext.flow({n: k + 1}, {u: big(), v: big()})[0] >= k + 1
+                    and ext.flow({u: big(), v: big()}, {n: k + 1})[0] >= k + 1)
+        return endgame_ok()
+
     while True:
-        tails = sorted((u for u in np.flatnonzero(ext.m_in).tolist() for _ in range(int(ext.m_in[u]))), key=lambda v: pos[v])
-        heads = sorted((v for v in np.flatnonzero(ext.m_out).tolist() for _ in range(int(ext.m_out[v]))), key=lambda v: pos[v])
+        tails, heads = ends(ext.m_in), ends(ext.m_out)
         if not tails or not heads:
             pending.extend(heads)
             return finish(tails)
         # Mader: for every arc s -> v some arc u -> s splits off admissibly with it
         v = heads[0]
-        D = len(tails)
-        rest = [tails[(D // 2 + t) % D] for t in range(D)]
-        tried = set()
-        done = False
-        for u in rest:
-            if v == u or u in tried or not cands.ok(u, v):
-                continue
-            tried.add(u)
-            if len(tried) > max_tries:
-                break
-            # admissible iff every X ⊇ {u, v} has ρ(X), δ(X) ≥ k + 1 before the split (both lose 1)
-            if int(ext.m_out.sum()) - 1 >= k and int(ext.m_in.sum()) - 1 >= k:
-                val, _ = ext.flow({n: k + 1}, {u: big(), v: big()})
-                ok = val >= k + 1
-                if ok:
-                    val, _ = ext.flow({u: big(), v: big()}, {n: k + 1})
-                    ok = val >= k + 1
-            else:
-                ok = endgame_ok()
-            if ok:
-                ext.m_in[u] -= 1
-                ext.m_out[v] -= 1
-                ext.add_link(u, v)
-                added.append((u, v))
-                if verified is not None and int(ext.m_out.sum()) >= k and int(ext.m_in.sum()) >= k:
-                    verified.add((u, v))
-                done = True
-                break
-        if not done:
+        u = partner(tails, lambda u: (u, v), admissible_arc)
+        if u is None:
             ext.m_out[v] -= 1
             ext.sync()
             stuck += 1
             pending.append(v)
+            continue
+        ext.m_in[u] -= 1
+        ext.m_out[v] -= 1
+        ext.add_link(u, v)
+        added.append((u, v))
+        if verified is not None and int(ext.m_out.sum()) >= k and int(ext.m_in.sum()) >= k:
+            verified.add((u, v))
 
 
 # --------------------------------------------------------------------------------------------
