@@ -1718,6 +1718,7 @@ def _split_off(
             v = min(range(n), key=lambda x: (len(g.out[x]), -pos[x]))
             ext.m_out[v] += 1
             ext.sync()
+
         def admissible(u: int, v: int) -> bool:
             # every X ⊇ {u, v} has d(X) ≥ k + 2 before the split (it loses 2); tested before touching
             # the graph, truncated at k + 2
@@ -1753,6 +1754,7 @@ def _split_off(
         for t in range(abs(diff)):
             arr[pool[t % n]] += 1
         ext.sync()
+
     def admissible_arc(u: int, v: int) -> bool:
         # every X ⊇ {u, v} has ρ(X), δ(X) ≥ k + 1 before the split (both lose 1)
         if int(ext.m_out.sum()) - 1 >= k and int(ext.m_in.sum()) - 1 >= k:
