@@ -4,6 +4,7 @@
     python benchmarks/bench_runtime.py --only lockstep --reps 2
     python benchmarks/bench_runtime.py --only realtime --rt-steps 1200
     python benchmarks/bench_runtime.py --only budget --reps 3    # why the lockstep ratio is what it is
+    python benchmarks/bench_runtime.py --only stalls --reps 4    # a late world's catch-up, A/B
 
 *Lockstep*: ``run_scenario(mode="lockstep")`` of the 4-, 16- and 32-AV scenarios, next to a *bare
 round* measured in the same invocation: the same processes (a hub, a world, one per AV) on the same
@@ -27,6 +28,10 @@ tight loop, and in bursts each after a 0.5 ms wait, as in a run, where each proc
 millisecond between waits while others run.  ``bare / (bare + work)`` bounds the ratio for a runtime whose
 plumbing cost no more than the bare round's: the target 0.7 needs the runtime's extra CPU per step within
 0.43 x the bare round's.
+
+*Stalls* (``--only stalls``, not in the default run): realtime highway-32 with the world stopped 5 times
+(SIGSTOP, ``--stall-ms``), its late ticks sent back to back (``--catch-up-gap 0``) or 0.5 dt apart (the
+default), alternating: the deadline misses a late world causes.
 
 *Messages*: measured messages per step (world-side count) and deliveries per step (sum of what the
 agents accepted) beside the paper's Table 1 (links × communication rate per step).
@@ -535,6 +540,43 @@ def runtime_realtime(path: Path, steps: int) -> dict:
     }
 
 
+def runtime_stalls(path: Path, steps: int, stalls: int, stall_ms: float, gap: float) -> dict:
+    """A realtime run whose world is stopped (SIGSTOP) ``stalls`` times for ``stall_ms``, evenly over the
+    middle of the run, with the world's ``--catch-up-gap`` ``gap``: the deadline misses the stalls cause."""
+    import signal
+
+    from itsobs_mesh.design import simple_design
+    from itsobs_mesh.runtime.launcher import run_scenario
+    from itsobs_mesh.scenario import load_scenario
+
+    scn = load_scenario(path)
+    done = []
+
+    def ready(info):
+        pid = info["pids"]["world"]
+        span = steps * scn.dt
+
+        def stall():
+            time.sleep(1.0 + 0.15 * span)  # ~1 s from ready to the first tick; then clear of start-up
+            for _ in range(stalls):
+                try:
+                    os.kill(pid, signal.SIGSTOP)
+                    time.sleep(stall_ms / 1000)
+                finally:
+                    os.kill(pid, signal.SIGCONT)
+                done.append(time.monotonic())
+                time.sleep(0.7 * span / stalls)
+
+        threading.Thread(target=stall, daemon=True).start()
+
+    res = run_scenario(path, mode="realtime", steps=steps, design=simple_design(scn), on_ready=ready,
+                       run_timeout=120 + steps * scn.dt * 2, world_args=["--catch-up-gap", str(gap)])
+    rows = res.summary["per_av"].values()
+    return {"misses": sum(r["deadline_misses"] or 0 for r in rows), "late": sum(r["late"] or 0 for r in rows),
+            "avs_with_misses": sum(1 for r in rows if r["deadline_misses"]), "stalls": len(done),
+            "overruns": res.summary["world_overruns"]}
+
+
 def table1(n: int, arcs: int, measured_msgs: float, measured_deliv: float, diameter: int) -> str:
     return (f"  Table 1 (links x rate per step), n = {n}: [26] n(n-1)x1 = {n * (n - 1)}; [27-29] 3n x1 = {3 * n}; "
             f"[30,31] n x L, L > diameter {diameter}: > {n * diameter}; this work n x1 = {n}\n"
@@ -548,8 +590,10 @@ def main(argv=None) -> int:
     if argv and argv[0] == "--bare-role":
         return _role_main(argv[1:])
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", choices=("lockstep", "realtime", "budget"),
-                   help="one section (budget is not in the default run: it is a diagnosis of the lockstep ratio)")
+    p.add_argument("--only", choices=("lockstep", "realtime", "budget", "stalls"),
+                   help="one section (budget and stalls are not in the default run: they diagnose the lockstep "
+                        "ratio and realtime misses)")
+    p.add_argument("--stall-ms", type=float, default=60.0, help="--only stalls: how long each stop of the world lasts")
     p.add_argument("--reps", type=int, default=2)
     p.add_argument("--scale", type=float, default=1.0, help="multiply the lockstep step counts")
     p.add_argument("--rt-steps", type=int, default=1200)
@@ -609,6 +653,25 @@ def main(argv=None) -> int:
                 print(f"  {'':11s} {what} {h['total_ms']:6.2f} ms/step (agent {h['agent_ms']:.3f}, world "
                       f"{h['world_ms']:.3f}): ratio bound bare / (bare + work) = {h['bound']:.2f}")
             out.setdefault("budget", {})[name] = r
+    if a.only == "stalls":
+        from itsobs_mesh.runtime.world import CATCH_UP_GAP
+
+        path = ROOT / "deploy" / "scenarios" / "highway-32.toml"
+        steps = min(a.rt_steps, 600)
+        print(f"Stalls: highway-32 realtime, {steps} steps, the world stopped 5 times for {a.stall_ms:g} ms each "
+              f"(SIGSTOP), late ticks sent back to back (--catch-up-gap 0) or {CATCH_UP_GAP} dt apart (the default); "
+              f"{a.reps} alternating runs each")
+        got: dict[float, list[dict]] = {0.0: [], CATCH_UP_GAP: []}
+        for _ in range(a.reps):
+            for gap in got:
+                r = runtime_stalls(path, steps, 5, a.stall_ms, gap)
+                got[gap].append(r)
+                print(f"  gap {gap:4.2f} dt: deadline misses {r['misses']:5d} (AVs with misses {r['avs_with_misses']:2d}), "
+                      f"late messages {r['late']}, world overruns {r['overruns']}, stalls {r['stalls']}", flush=True)
+        for gap, rs in got.items():
+            ms = sorted(r["misses"] for r in rs)
+            print(f"  gap {gap:4.2f} dt: runs with misses {sum(1 for m in ms if m)} of {len(ms)}, misses {ms}")
+        out["stalls"] = {str(g): rs for g, rs in got.items()}
     if a.only in (None, "realtime"):
         path = ROOT / "deploy" / "scenarios" / "highway-32.toml"
         print(f"Realtime: highway-32, dt = 0.05 s, {a.rt_steps} steps; load average before: {os.getloadavg()[0]:.1f}")

@@ -212,6 +212,7 @@ def run_scenario(
     on_ready: Callable[[dict], None] | None = None,
     topology: str = "router",
     on_started: Callable[[dict], None] | None = None,
+    world_args: Sequence[str] = (),
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
 
@@ -223,7 +224,8 @@ def run_scenario(
     ``on_started(info)`` is called once the launcher's session is open and before any child is
     spawned, ``on_ready(info)`` once every process has joined (just before ``ctl/start``); ``info``
     has ``run_id``, ``endpoints`` (the launcher's first; agents started by hand connect to it),
-    ``workdir`` and, for ``on_ready``, the children's ``pids``.
+    ``workdir`` and, for ``on_ready``, the children's ``pids``.  ``world_args`` are appended to the world's
+    command line (experiments: e.g. ``--catch-up-gap``, ``--deadline-fraction``).
     """
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -340,7 +342,7 @@ def run_scenario(
                      "--join-timeout", str(join_timeout), *common, *net_args(1)]
             if seed is not None:
                 wargs += ["--seed", str(seed)]
-            children.spawn("world", wargs)
+            children.spawn("world", [*wargs, *world_args])
             for i, a in enumerate(spawned, start=2):
                 av_argv[a] = [*_module_argv("agent"), "--setup", str(setup_file), "--id", a,
                               "--stall-timeout", str(stall_timeout),

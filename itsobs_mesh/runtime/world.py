@@ -11,7 +11,7 @@ Clock: *lockstep* — step k+1 is published once every AV whose liveliness token
 published its message of step k (an AV that vanishes is no longer waited for; a live one silent
 for ``--stall-timeout`` is given up on, logged), and tick k+1 names the AVs it went on without at step k
 (their neighbours stop waiting for them too).  *realtime* — step k is published at t0 + (k−1)·dt
-of wall-clock time whatever the AVs do (a world that fell behind catches up with ticks ``CATCH_UP_GAP``·dt
+of wall-clock time whatever the AVs do (a world that fell behind catches up with ticks ``--catch-up-gap``·dt
 apart, not back to back); AVs wait for neighbours ``deadline_fraction``·dt at most and never past the next
 tick.
 
@@ -65,11 +65,15 @@ CATCH_UP_GAP = 0.5
 class WorldProcess:
     def __init__(self, scenario: Scenario, keys: Keys, mode: str = "lockstep", steps: int | None = None,
                  seed: int | None = None, wait_start: bool = False, launcher: str | None = None,
-                 stall_timeout: float = 10.0, join_timeout: float = 120.0, deadline_fraction: float = 1.0):
+                 stall_timeout: float = 10.0, join_timeout: float = 120.0, deadline_fraction: float = 1.0,
+                 catch_up_gap: float = CATCH_UP_GAP):
         if mode not in MODES:
             raise ValueError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
         if not 0 < deadline_fraction <= 1:
             raise ValueError(f"--deadline-fraction {deadline_fraction}: expected a number in (0, 1]")
+        if not 0 <= catch_up_gap <= 1:
+            raise ValueError(f"--catch-up-gap {catch_up_gap}: expected a number in [0, 1]")
+        self.catch_up_gap = catch_up_gap
         self.scenario = scenario
         self.keys = keys
         self.mode = mode
@@ -391,10 +395,10 @@ class WorldProcess:
                 return
             if self.mode == "realtime":
                 nominal = self.t_start + (k - 1) * dt
-                # a late world catches up, but no faster than a tick every CATCH_UP_GAP·dt: the AVs end a
+                # a late world catches up, but no faster than a tick every catch_up_gap·dt: the AVs end a
                 # step's wait for their neighbours at the next tick, so ticks sent back to back would make
                 # every AV miss every neighbour
-                wait = max(nominal, last_tick + CATCH_UP_GAP * dt) - time.monotonic()
+                wait = max(nominal, last_tick + self.catch_up_gap * dt) - time.monotonic()
                 if wait > 0 and self.stop.wait(wait):
                     return
                 if time.monotonic() - nominal > 0.5 * dt:
@@ -476,6 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--deadline-fraction", type=float, default=1.0,
                    help="realtime: AVs wait at most this fraction of dt for their neighbours (and never past "
                         "the next tick; default 1: a step-k message must arrive before step k+1 starts)")
+    p.add_argument("--catch-up-gap", type=float, default=CATCH_UP_GAP,
+                   help=f"realtime: a world behind its clock sends its late ticks at least this fraction of dt "
+                        f"apart (default {CATCH_UP_GAP}; 0: back to back)")
     return p
 
 
@@ -489,7 +496,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         scenario = load_scenario(args.scenario)
         wp = WorldProcess(scenario, Keys(args.run or scenario.name), args.mode, args.steps, args.seed,
                           args.wait_start, args.launcher, args.stall_timeout, args.join_timeout,
-                          args.deadline_fraction)
+                          args.deadline_fraction, args.catch_up_gap)
         conf = make_config(args.listen, args.connect, args.zenoh_config)
     except (ValueError, OSError) as exc:
         print(f"itsobs-mesh world: error: {exc}", file=sys.stderr)

@@ -55,14 +55,10 @@ def test_the_world_does_not_score_a_fresh_message_as_the_estimate_of_the_step_be
     assert wp.latest["b"] == 3 and wp.per_step_msgs[3] == 2  # but it is b's message of step 3 all the same
 
 
-def test_a_late_realtime_world_catches_up_without_sending_its_ticks_back_to_back(load):
-    """The AVs end a step's wait at the next tick: a world that fell behind its clock and sent the late
-    ticks back to back would make every AV miss every neighbour.  It sends them CATCH_UP_GAP·dt apart."""
+def _late_world_ticks(wp: WorldProcess) -> dict[int, float]:
+    """When ``wp`` published each tick of a realtime run in which it stalls 4 dt after tick 3."""
     import time
 
-    from itsobs_mesh.runtime import world as W
-
-    wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", steps=16)
     dt = wp.scenario.dt
     sent: dict[int, float] = {}
     publish = wp._publish
@@ -76,9 +72,26 @@ def test_a_late_realtime_world_catches_up_without_sending_its_ticks_back_to_back
 
     wp._publish = timed
     wp._steps({a: _Pub() for a in wp.ids}, _Pub())
+    return sent
+
+
+def test_a_late_realtime_world_catches_up_without_sending_its_ticks_back_to_back(load):
+    """The AVs end a step's wait at the next tick: a world that fell behind its clock and sent the late
+    ticks back to back would make every AV miss every neighbour.  It sends them CATCH_UP_GAP·dt apart."""
+    from itsobs_mesh.runtime import world as W
+
+    wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", steps=16)
+    dt = wp.scenario.dt
+    sent = _late_world_ticks(wp)
     gaps = [sent[k + 1] - sent[k] for k in range(1, 16)]
     assert all(g >= W.CATCH_UP_GAP * dt - 0.002 for g in gaps), gaps
     assert gaps[3] < 0.9 * dt  # it does catch up: ticks 5.. come sooner than every dt ...
     behind = [sent[k] - (wp.t_start + (k - 1) * dt) for k in range(1, 17)]
     assert behind[4] > 2 * dt and behind[-1] < 0.5 * dt  # ... until it is back on its clock
     assert wp.overruns >= 3
+
+
+def test_catch_up_gap_zero_sends_the_late_ticks_back_to_back(load):
+    wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", steps=8, catch_up_gap=0.0)
+    sent = _late_world_ticks(wp)
+    assert sent[5] - sent[4] < 0.25 * wp.scenario.dt  # ticks 4 and 5 were both overdue
