@@ -56,9 +56,10 @@ log = logging.getLogger("itsobs_mesh.world")
 MODES = ("lockstep", "realtime")
 PROGRESS_PERIOD_S = 0.1
 # realtime: a world behind its clock (descheduled, a host stall) sends its late ticks at least this many dt
-# apart (see ``_steps``).  Measured, highway-32, 600 steps, the world stopped 5 times for 60 ms (SIGSTOP):
-# runs with deadline misses the stalls caused, 6 of 7 with the late ticks sent back to back, 3 of 7 with them
-# 0.5 dt apart (0.25 dt: 344 misses in a run with 100 ms stops, 0 with 0.5 dt)
+# apart (see ``_steps``).  Measured with ``benchmarks/bench_runtime.py --only stalls --reps 3`` (highway-32,
+# the world stopped 5 times for 60 ms): deadline misses 41, 65 and 142 with the late ticks back to back
+# (``--catch-up-gap 0``), 0, 0 and 213 with them 0.5 dt apart.  (A stop inside the fan-out of the ticks
+# delays some AVs' ticks only: pacing cannot help there.)
 CATCH_UP_GAP = 0.5
 
 
