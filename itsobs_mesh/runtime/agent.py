@@ -17,8 +17,9 @@ What an agent does (DESIGN.md §1, §5):
    skipped by the world, and a live one that stays silent longer than ``--stall-timeout`` is given up
    on (counted as a miss and a stall, logged); an AV the world went on without (paused, cut off) skips
    to the newest tick it holds;
-   *realtime*: until all are heard, the deadline passes, or the next tick arrives; each live
-   in-neighbour not heard by then is a deadline miss, and its late message is dropped.
+   *realtime*: until all are heard or step k+1 starts (its tick arrives) — or, when the world asks AVs to
+   wait less than a step (``world --deadline-fraction``), until that deadline; each live in-neighbour not
+   heard by then is a deadline miss, and its late message is dropped.
 3. Runs the observer step (``observer.StepPlans``, as ``simulate``) on what it heard (weights
    renormalised inside it), and after the run's last step publishes its final posterior on
    ``av/<me>/final``.
@@ -240,6 +241,17 @@ class Agent:
         skipped = self._skipped_by_world(step)
         return [j for j in self.in_nbrs if j not in got and j in present and j not in silent
                 and self._appeared.get(j, 0.0) <= self._t_tick and j not in skipped]
+
+    def _realtime_wait(self, reading: codec.SensorReading) -> float:
+        """How long after its tick a realtime step waits for the neighbours at most (the next tick ends the
+        wait sooner).  A deadline of a whole step means "before step k+1 starts", and step k+1 starts with
+        its tick, whenever the world sends it: when the world is late (descheduled, stopped in the middle
+        of its fan-out), a neighbour whose tick came late publishes late, but before the next tick, and
+        this AV could not have started step k+1 earlier anyway.  Measured why: see CATCH_UP_GAP in
+        world.py.  (``stall_timeout`` bounds the wait if no tick ever comes.)"""
+        if reading.deadline_ms >= 1000.0 * self.setup.dt * (1 - 1e-9):
+            return self.stall_timeout
+        return reading.deadline_ms / 1000.0
 
     def _skipped_by_world(self, step: int) -> tuple[str, ...]:
         """The AVs whose message of ``step`` the world went on without, as the tick of step + 1 names them
@@ -607,7 +619,7 @@ class Agent:
                 with self._lock:
                     self.counters.published += 1
 
-            deadline = t_recv + (reading.deadline_ms / 1000.0 if realtime else self.stall_timeout)
+            deadline = t_recv + (self._realtime_wait(reading) if realtime else self.stall_timeout)
             t2 = time.perf_counter()
             overtaken = 0  # lockstep: the tick of a later step that ended the wait (the world went on without us)
             with cond:

@@ -56,10 +56,10 @@ log = logging.getLogger("itsobs_mesh.world")
 MODES = ("lockstep", "realtime")
 PROGRESS_PERIOD_S = 0.1
 # realtime: a world behind its clock (descheduled, a host stall) sends its late ticks at least this many dt
-# apart (see ``_steps``).  Measured with ``benchmarks/bench_runtime.py --only stalls --reps 3`` (highway-32,
-# the world stopped 5 times for 60 ms): deadline misses 41, 65 and 142 with the late ticks back to back
-# (``--catch-up-gap 0``), 0, 0 and 213 with them 0.5 dt apart.  (A stop inside the fan-out of the ticks
-# delays some AVs' ticks only: pacing cannot help there.)
+# apart, counted from the end of the previous fan-out (see ``_steps``; the AVs wait for their neighbours until
+# the next tick, ``Agent._realtime_wait``).  Measured with ``benchmarks/bench_runtime.py --only stalls``
+# (highway-32, the world stopped 5 times): deadline misses per run with the late ticks back to back
+# (``--catch-up-gap 0``) / 0.5 dt apart — 60 ms stops: 50, 75, 216 / 0, 0, 28; 150 ms stops: 1896, 1898 / 0, 37.
 CATCH_UP_GAP = 0.5
 
 
@@ -406,8 +406,8 @@ class WorldProcess:
                     self.overruns += 1
             if k in self.faults.schedule:  # executed by the launcher, announced before the tick
                 self.faults.apply_due(self.session, k)
-            last_tick = time.monotonic()
             self._publish(nxt, sensor_pubs, truth_pub)
+            last_tick = time.monotonic()  # the fan-out's end: its last AV, too, gets CATCH_UP_GAP·dt
             if k < self.steps:
                 nxt = self._prepare_step()
             if self.mode == "lockstep":

@@ -64,8 +64,9 @@ class _Driver:
         self.thread = threading.Thread(target=self.ag._loop, args=(None, self.pub), daemon=True)
         self.thread.start()
 
-    def tick(self, step: int) -> None:
-        self.ag._on_sensor(_Sample(self.ag.keys.sensor("c"), codec.encode_sensor(codec.SensorReading(step, "c", STEPS))))
+    def tick(self, step: int, deadline_ms: float = 0.0) -> None:
+        self.ag._on_sensor(_Sample(self.ag.keys.sensor("c"), codec.encode_sensor(
+            codec.SensorReading(step, "c", STEPS, deadline_ms=deadline_ms))))
 
     def msg(self, step: int, *senders: str, value: float = 0.0, fresh: bool = False) -> None:
         for j in senders:
@@ -171,3 +172,30 @@ def test_a_fresh_neighbour_message_is_heard_but_not_used(driver):
     d.msg(2, "a", "b", "d", value=1.0)
     d.until(lambda: d.ag.k == 2)
     assert [(m.step, m.fresh) for m in d.pub.sent] == [(1, True), (2, False)]
+
+
+def test_realtime_a_whole_step_deadline_lasts_until_the_next_tick(driver):
+    """With a deadline of a whole step (the default), a neighbour's message counts until step k+1 starts,
+    i.e. until its tick comes, however late the world sends it; a shorter deadline is a deadline."""
+    d = driver()
+    dt_ms = 1000 * d.ag.setup.dt
+    d.tick(1, deadline_ms=dt_ms)
+    d.msg(1, "a", "b")
+    time.sleep(4 * d.ag.setup.dt)  # the world is late with tick 2, and so is d's tick 1: d has not published
+    assert d.ag.k == 0
+    d.msg(1, "d")
+    d.until(lambda: d.ag.k == 1)
+    assert d.ag.counters.deadline_misses == 0 and d.ag.heard_last == ("a", "b", "d")
+    d.tick(2, deadline_ms=dt_ms)
+    d.msg(2, "a", "b")
+    d.tick(3, deadline_ms=dt_ms)  # step 3 starts: d's message of step 2 is missed
+    d.until(lambda: d.ag.k >= 2)
+    assert d.ag.counters.deadline_misses == 1 and d.ag.missed_last == ("d",)
+
+
+def test_realtime_a_shorter_deadline_is_kept(driver):
+    d = driver()
+    d.tick(1, deadline_ms=0.5 * 1000 * d.ag.setup.dt)  # world --deadline-fraction 0.5
+    d.msg(1, "a", "b")
+    d.until(lambda: d.ag.k == 1, timeout=2.0)
+    assert d.ag.counters.deadline_misses == 1 and d.ag.missed_last == ("d",)
