@@ -294,6 +294,15 @@ def runtime_lockstep(path: Path, steps: int, topology: str = "router", cpu: "_Cp
     return {**res.summary, "t0_mono": started.get("t0")}
 
 
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system, s) of process ``pid`` so far, from /proc (OSError once it is gone)."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / _TICK
+
+
 class _CpuSeries(threading.Thread):
     """CPU time of a run's processes (the children, and this process: it hosts the router), sampled from /proc
     every 0.1 s, for the CPU each process spends per step in the steady part of a run."""
@@ -303,7 +312,6 @@ class _CpuSeries(threading.Thread):
         self.pids: dict[str, int] = {"router": os.getpid()}
         self.samples: list[tuple[float, dict[str, float]]] = []
         self.halt = threading.Event()
-        self.tick = os.sysconf("SC_CLK_TCK")
 
     def watch(self, pids: dict[str, int]) -> None:
         self.pids.update(pids)
@@ -313,8 +321,7 @@ class _CpuSeries(threading.Thread):
             now, cpu = time.monotonic(), {}
             for name, pid in list(self.pids.items()):
                 try:
-                    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                    cpu[name] = (int(f[11]) + int(f[12])) / self.tick
+                    cpu[name] = _cpu_s(pid)
                 except (OSError, IndexError, ValueError):
                     pass
             self.samples.append((now, cpu))
@@ -457,7 +464,7 @@ def _steal_s() -> float:
     """CPU time the hypervisor gave other guests while this machine's CPUs wanted to run (all CPUs, s)."""
     try:
         fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+        return int(fields[8]) / _TICK
     except (OSError, IndexError, ValueError):
         return float("nan")
 
@@ -471,7 +478,6 @@ class _Sampler(threading.Thread):
         self.rss: dict[str, int] = {}
         self.cpu: dict[str, float] = {}
         self.stop = threading.Event()
-        self.tick = os.sysconf("SC_CLK_TCK")
         self.steal0 = self.steal_last = _steal_s()
         self.steal_worst = 0.0  # the most steal time in one 0.5 s sample (all CPUs)
 
@@ -484,8 +490,7 @@ class _Sampler(threading.Thread):
                 try:
                     st = Path(f"/proc/{pid}/status").read_text()
                     rss = int(st.split("VmRSS:")[1].split()[0]) // 1024
-                    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                    cpu = (int(f[11]) + int(f[12])) / self.tick
+                    cpu = _cpu_s(pid)
                 except (OSError, IndexError, ValueError):
                     continue
                 self.rss[name] = max(self.rss.get(name, 0), rss)
