@@ -259,6 +259,13 @@ class Agent:
         nxt = self.inbox.sensors.get(step + 1)
         return nxt.skipped if nxt is not None else ()
 
+    def _publish(self, pub, step: int, reading: codec.SensorReading, fresh: bool = False) -> None:
+        """This AV's one message of ``step``: its estimate and its reading of the step."""
+        msg = codec.AvMessage(step, self.me, self._sent(step), reading.measurement, time.time(), fresh)
+        pub.put(codec.encode_av_message(msg))
+        with self._lock:
+            self.counters.published += 1
+
     def _sent(self, step: int) -> np.ndarray:
         """The estimate this AV publishes at ``step``: its own, unless it plays a compromised vehicle."""
         if self.tamper is not None and step >= self.tamper[0]:
@@ -614,10 +621,7 @@ class Agent:
             self.mode = "realtime" if realtime else "lockstep"
             fresh = self.fresh
             if not fresh:  # a fresh AV has no estimate yet: it publishes once it has one (below)
-                msg = codec.AvMessage(step, self.me, self._sent(step), reading.measurement, time.time())
-                pub.put(codec.encode_av_message(msg))
-                with self._lock:
-                    self.counters.published += 1
+                self._publish(pub, step, reading)
 
             deadline = t_recv + (self._realtime_wait(reading) if realtime else self.stall_timeout)
             t2 = time.perf_counter()
@@ -687,10 +691,7 @@ class Agent:
                 self.fresh = False
             if fresh:  # its message of this step, after the fact: marked, so that nobody takes its x̂_{k|k}
                 # (or, having heard nobody, its stale estimate) for x̂_{k-1|k-1}
-                msg = codec.AvMessage(step, self.me, self._sent(step), reading.measurement, time.time(), fresh=True)
-                pub.put(codec.encode_av_message(msg))
-                with self._lock:
-                    self.counters.published += 1
+                self._publish(pub, step, reading, fresh=True)
             with cond:
                 self.k = step
                 for s in [s for s in self.inbox.msgs if s <= step]:
