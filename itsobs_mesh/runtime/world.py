@@ -12,8 +12,8 @@ published its message of step k (an AV that vanishes is no longer waited for; a 
 for ``--stall-timeout`` is given up on, logged), and tick k+1 names the AVs it went on without at step k
 (their neighbours stop waiting for them too).  *realtime* — step k is published at t0 + (k−1)·dt
 of wall-clock time whatever the AVs do (a world that fell behind catches up with ticks ``--catch-up-gap``·dt
-apart, not back to back); AVs wait for neighbours ``deadline_fraction``·dt at most and never past the next
-tick.
+apart, not back to back); AVs wait for their neighbours until the next tick, or ``deadline_fraction``·dt
+when that is less than a step.
 
 Scorekeeping: it subscribes to ``av/*/msg`` and ``av/*/final`` (the estimates x̂_{j,k-1|k-1} ride
 on the step-k messages), so it knows every AV's MSE — it is the only process that holds both truth
@@ -480,7 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--join-timeout", type=float, default=120.0)
     p.add_argument("--deadline-fraction", type=float, default=1.0,
                    help="realtime: AVs wait at most this fraction of dt for their neighbours (and never past "
-                        "the next tick; default 1: a step-k message must arrive before step k+1 starts)")
+                        "the next tick; default 1: a step-k message must arrive before step k+1 starts, "
+                        "however late the world sends its tick)")
     p.add_argument("--catch-up-gap", type=float, default=CATCH_UP_GAP,
                    help=f"realtime: a world behind its clock sends its late ticks at least this fraction of dt "
                         f"apart (default {CATCH_UP_GAP}; 0: back to back)")
