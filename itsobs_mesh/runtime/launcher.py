@@ -882,8 +882,8 @@ def launch(
     on_started: Callable[[dict], None] | None = None,
     progress: Callable[[codec.Progress], None] | None = None,
 ) -> RunResult:
-    """Run ``options`` as ``itsobs-mesh run`` does: SIGTERM stops it like Ctrl-C (KeyboardInterrupt);
-    RunError (or ValueError, OSError) if it could not complete."""
+    """Run ``options`` as ``itsobs-mesh run`` does: SIGINT and SIGTERM stop it like Ctrl-C
+    (KeyboardInterrupt); RunError (or ValueError, OSError) if it could not complete."""
     o = options
     setup_logging()
     if not o.quiet_zenoh:
@@ -901,6 +901,9 @@ def launch(
         Path(o.record).parent.mkdir(parents=True, exist_ok=True)
         extra.append(launcher_extra(o.record))
     old = signal.signal(signal.SIGTERM, on_term)
+    # a launcher started from a non-interactive shell's background job inherits SIGINT ignored, and
+    # Python then never raises KeyboardInterrupt: Ctrl-C (or kill -INT) would leave the run going
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return run_scenario(
             o.scenario,
@@ -921,6 +924,7 @@ def launch(
         )
     finally:
         signal.signal(signal.SIGTERM, old)
+        signal.signal(signal.SIGINT, old_int)
 
 
 EXIT_DIVERGED = 3  # an AV's error diverged (README "Exit codes")

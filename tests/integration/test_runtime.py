@@ -172,9 +172,17 @@ def _reap(proc: subprocess.Popen, run_id: str) -> None:
             pass
 
 
-def test_ctrl_c_of_the_launcher_leaves_no_process_behind():
+@pytest.mark.parametrize("sigint_ignored", [False, True], ids=["terminal", "background-job"])
+def test_ctrl_c_of_the_launcher_leaves_no_process_behind(sigint_ignored):
+    # a non-interactive shell's background job (``cmd &``, CI runners) starts with SIGINT ignored: the
+    # launcher must still stop on it
     run_id = f"sigint-{os.getpid()}-{time.monotonic_ns()}"
-    proc = _start_launcher(run_id)
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if sigint_ignored else None
+    try:
+        proc = _start_launcher(run_id)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)
     try:
         _wait_children(run_id, 5, 30.0)  # world + 4 agents
         time.sleep(2.0)  # well into the run
