@@ -138,16 +138,14 @@ def _component_bound(g: _IG, k: int) -> int:
     return k * max(int((~has_in).sum()), int((~has_out).sum()))
 
 
-def _packing_bound(g: _IG, k: int, roots: tuple[int, ...] | None = None):
+def _packed_families(g: _IG, k: int) -> tuple[list[tuple[frozenset[int], int]], list[tuple[frozenset[int], int]]]:
+    """Deficient in-/out-sets from closest minimum cuts at two far-apart roots (and the singletons),
+    packed disjointly; the out-family is empty for an undirected network."""
     n = g.n
-    if n < 2:
-        return LowerBound(k, 0, 0, 0, 0, (), (), "fewer than two AVs"), [], []
-    if roots is None:
-        r0 = 0
-        roots = (r0, _far_root(g, r0))
+    r0 = 0
     ins: list[tuple[frozenset[int], int, int]] = []
     outs: list[tuple[frozenset[int], int, int]] = []
-    for r in dict.fromkeys(roots):
+    for r in dict.fromkeys((r0, _far_root(g, r0))):
         a, b = _deficient_link_sets(g, k, r)
         ins += _clean(a, n)
         outs += _clean(b, n)
@@ -157,41 +155,7 @@ def _packing_bound(g: _IG, k: int, roots: tuple[int, ...] | None = None):
             ins.append((frozenset([v]), k - len(g.inn[v]), v))
         if g.directed and len(g.out[v]) < k:
             outs.append((frozenset([v]), k - len(g.out[v]), v))
-    fam_in = _pack(ins)
-    fam_out = _pack(outs) if g.directed else fam_in
-    s_in = sum(d for _, d in fam_in)
-    s_out = sum(d for _, d in fam_out)
-    if g.directed:
-        sub = max(s_in, s_out)
-        deg = max(sum(max(0, k - len(g.inn[v])) for v in range(n)), sum(max(0, k - len(g.out[v])) for v in range(n)))
-    else:
-        sub = math.ceil(s_in / 2)
-        deg = math.ceil(sum(max(0, k - len(g.out[v])) for v in range(n)) / 2)
-    comp = _component_bound(g, k)
-    value = max(sub, deg, comp)
-    reason = "subpartition" if value == sub else ("degree" if value == deg else "components")
-    if sub == 0 and value == 0:
-        reason = "already k-link-connected"
-
-    def names(fam):
-        return tuple(
-            sorted(
-                ((tuple(sorted((g.nodes[i] for i in X), key=str)), d) for X, d in fam),
-                key=lambda t: [str(x) for x in t[0]],
-            )
-        )
-
-    lb = LowerBound(
-        kappa=k,
-        value=value,
-        subpartition_bound=sub,
-        degree_bound=deg,
-        component_bound=comp,
-        in_sets=names(fam_in),
-        out_sets=names(fam_out) if g.directed else (),
-        reason=reason,
-    )
-    return lb, ins, outs
+    return _pack(ins), (_pack(outs) if g.directed else [])
 
 
 def _certified(
@@ -205,13 +169,20 @@ def _certified(
         if seen & X:
             return None
         seen |= X
-        if in_side:
-            d = sum(1 for v in X for u in g.inn[v] if u not in X)
-        else:
-            d = sum(1 for v in X for u in g.out[v] if u not in X)
+        across = g.inn if in_side else g.out
+        d = sum(1 for v in X for u in across[v] if u not in X)
         if d < k:
             fam.append((X, k - d))
     return fam
+
+
+def _named(g: _IG, fam: list[tuple[frozenset[int], int]]) -> tuple[tuple[tuple[Hashable, ...], int], ...]:
+    return tuple(
+        sorted(
+            ((tuple(sorted((g.nodes[i] for i in X), key=str)), d) for X, d in fam),
+            key=lambda t: [str(x) for x in t[0]],
+        )
+    )
 
 
 def _bound(g: _IG, k: int, ext: "_Ext") -> LowerBound:
@@ -225,9 +196,9 @@ def _bound(g: _IG, k: int, ext: "_Ext") -> LowerBound:
     fam_out = _certified(g, k, ext.tight_sets(False), False) if g.directed else []
     how = "maximal tight sets of a minimal extension (Frank)"
     if fam_in is None or fam_out is None:
-        pb = _packing_bound(g, k)[0]
-        fam_in = [(frozenset(g.index[a] for a in X), d) for X, d in pb.in_sets] if fam_in is None else fam_in
-        fam_out = [(frozenset(g.index[a] for a in X), d) for X, d in pb.out_sets] if fam_out is None else fam_out
+        packed_in, packed_out = _packed_families(g, k)
+        fam_in = packed_in if fam_in is None else fam_in
+        fam_out = packed_out if fam_out is None else fam_out
         how = "closest minimum cuts, packed disjointly"
     s_in = sum(d for _, d in fam_in)
     s_out = sum(d for _, d in fam_out)
@@ -247,23 +218,14 @@ def _bound(g: _IG, k: int, ext: "_Ext") -> LowerBound:
         reason = "degree deficiency"
     else:
         reason = "components"
-
-    def names(fam):
-        return tuple(
-            sorted(
-                ((tuple(sorted((g.nodes[i] for i in X), key=str)), d) for X, d in fam),
-                key=lambda t: [str(x) for x in t[0]],
-            )
-        )
-
     return LowerBound(
         kappa=k,
         value=value,
         subpartition_bound=sub,
         degree_bound=deg,
         component_bound=comp,
-        in_sets=names(fam_in),
-        out_sets=names(fam_out) if g.directed else (),
+        in_sets=_named(g, fam_in),
+        out_sets=_named(g, fam_out) if g.directed else (),
         reason=reason,
     )
 

@@ -145,3 +145,40 @@ def test_strong_bridges_are_exactly_the_single_link_cuts(G):
             expect.add(e if G.is_directed() else tuple(sorted(e)))
     got = {e if G.is_directed() else tuple(sorted(e)) for e in R.strong_bridges(G)}
     assert got == expect
+
+
+class _NoTightSets:
+    """A minimal extension whose tight sets are not a subpartition: the bound falls back to packed cuts."""
+
+    def tight_sets(self, in_side: bool):
+        return None
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(graphs(max_n=7), st.integers(1, 3))
+def test_the_packed_cut_fallback_bound_is_a_true_certificate(G, k):
+    """The fallback (closest minimum cuts, packed disjointly) names disjoint AV sets whose deficiencies,
+    recomputed from the graph, give its value, and never exceeds the optimum."""
+    from itsobs_mesh.redundancy.flows import _IG
+    from itsobs_mesh.redundancy.lower_bound import _bound
+
+    lb = _bound(_IG(G), k, _NoTightSets())
+    if len(G) < 2:
+        assert lb.value == 0
+        return
+    for sets, entering in ((lb.in_sets, True), (lb.out_sets, False)):
+        members = [v for X, _ in sets for v in X]
+        assert len(members) == len(set(members)), "the sets are disjoint"
+        for X, d in sets:
+            inside = set(X)
+            if entering:
+                cut = sum(1 for u, v in G.edges() if v in inside and u not in inside)
+                if not G.is_directed():
+                    cut += sum(1 for u, v in G.edges() if u in inside and v not in inside)
+            else:
+                cut = sum(1 for u, v in G.edges() if u in inside and v not in inside)
+            assert d == k - cut > 0
+    if len(G) >= k + 1:
+        assert lb.value <= R.optimal_augmentation(G, k).n_added
+    if "packed" in lb.reason:
+        assert lb.value == lb.subpartition_bound
