@@ -10,7 +10,8 @@ so the steady-state covariance solves P = Φ P Φᵀ + Σ with Φ = (I − K D_C
 hear the same sensor get correlated errors.  MSE_i = Σ_h tr(P^h_ii) / (N·m).
 
 ``block_covariance`` (one HDV block) and ``steady_state`` (a whole design) are the public, stable entry
-points: the runtime's neighbour gate reads its threshold from the per-block covariance.
+points: the runtime's neighbour gate reads its threshold from the per-block covariance.  Every solve is
+split into the coordinate groups no matrix couples (``lyapunov``).
 """
 
 from __future__ import annotations
@@ -19,10 +20,10 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.linalg
 
 from itsobs_mesh.analysis.decomposition import HdvBlock, hdv_blocks
-from itsobs_mesh.design.certificate import alive_index, block_closed_loop
+from itsobs_mesh.design.certificate import Certificate, alive_index, block_closed_loop, groups_certificate
+from itsobs_mesh.design.lyapunov import assemble, solve_groups, state_groups
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario
 
@@ -52,14 +53,28 @@ def block_noise(block: HdvBlock, K: np.ndarray) -> np.ndarray:
 
 def block_covariance(block: HdvBlock, K: np.ndarray) -> np.ndarray:
     """Steady-state error covariance of one HDV block over its alive AVs (inf-filled if unstable)."""
+    return block_solution(block, K, certificate=False)[1]
+
+
+def block_solution(block: HdvBlock, K: np.ndarray, certificate: bool = True) -> tuple[Certificate | None, np.ndarray]:
+    """(certificate, steady-state covariance) of one HDV block over its alive AVs from one Lyapunov pair per
+    uncoupled coordinate group (``lyapunov``): P = ΦPΦᵀ + Σ and the certificate's X = ΦᵀXΦ + I share a Schur
+    form.  The covariance is inf-filled when ρ ≥ 1; the certificate is None unless asked for."""
     Phi = block_closed_loop(block, K)
     d = Phi.shape[0]
     if d == 0:
-        return np.zeros((0, 0))
-    if np.max(np.abs(np.linalg.eigvals(Phi))) >= 1.0:
-        return np.full((d, d), np.inf)
-    P, _ = dlyap_pair(Phi, block_noise(block, K), None)
-    return 0.5 * (P + P.T)
+        return (Certificate(block.hdv, 0.0, 0.0, 0.0, True) if certificate else None), np.zeros((0, 0))
+    if not np.all(np.isfinite(Phi)):
+        cert = Certificate(block.hdv, float("inf"), float("inf"), float("inf"), False)
+        return (cert if certificate else None), np.full((d, d), np.inf)
+    Sigma = block_noise(block, K)
+    solves = solve_groups(Phi, Sigma, state_groups(block.m, Phi, Sigma))
+    if any(g.P is None for g in solves):
+        P = np.full((d, d), np.inf)
+    else:
+        P = assemble(d, solves, "P")
+        P = 0.5 * (P + P.T)
+    return (groups_certificate(solves, block.hdv) if certificate else None), P
 
 
 @dataclass(frozen=True)
@@ -76,47 +91,19 @@ class SteadyState:
 def steady_state(scenario: Scenario, design: "Design", net: Network | None = None) -> SteadyState:
     """P per HDV block (Lyapunov) for the design's weights and gains, on ``net`` (renormalised) if given."""
     blocks = hdv_blocks(scenario, design.weights, net)
+    return blocks_steady_state(
+        scenario, blocks, [block_covariance(b, design.gains[:, h]) for h, b in enumerate(blocks)]
+    )
+
+
+def blocks_steady_state(scenario: Scenario, blocks: list[HdvBlock], covs: list[np.ndarray]) -> SteadyState:
+    """The ``SteadyState`` of per-block covariances over their alive AVs (``block_covariance``, ``block_solution``)."""
     n, N, m = blocks[0].n, len(blocks), blocks[0].m
     per = np.full((n, N), np.nan)
-    covs = []
-    for h, b in enumerate(blocks):
-        P = block_covariance(b, design.gains[:, h])
-        covs.append(P)
+    for h, (b, P) in enumerate(zip(blocks, covs)):
         for r, i in enumerate(alive_index(b)):
             per[i, h] = float(np.trace(P[r * m : (r + 1) * m, r * m : (r + 1) * m])) / m
     return SteadyState(scenario.av_ids, scenario.hdv_ids, per.mean(axis=1), per, tuple(covs))
-
-
-def dlyap_pair(Phi: np.ndarray, S1: np.ndarray, S2: np.ndarray | None):
-    """P = ΦPΦᵀ + S1 and Y = ΦᵀYΦ + S2 with one real Schur form (bilinear transform, LAPACK trsyl).
-
-    With M = (Φ − I)(Φ + I)⁻¹ = U T Uᵀ both become continuous Lyapunov equations, M X + X Mᵀ = C₁ and
-    Mᵀ Y + Y M = C₂, i.e. triangular Sylvester equations in T and Tᵀ.  Falls back to scipy if Φ + I is singular.
-    """
-    d = Phi.shape[0]
-    I = np.eye(d)
-    try:
-        inv = np.linalg.inv(Phi + I)
-    except np.linalg.LinAlgError:
-        P = scipy.linalg.solve_discrete_lyapunov(Phi, S1)
-        Y = scipy.linalg.solve_discrete_lyapunov(Phi.T, S2) if S2 is not None else None
-        return P, Y
-    M = (Phi - I) @ inv
-    T, U = scipy.linalg.schur(M, output="real")
-    trsyl = scipy.linalg.get_lapack_funcs("trsyl", (T,))
-    C1 = U.T @ (-2.0 * inv @ S1 @ inv.T) @ U
-    x, scale, info = trsyl(T, T, C1, trana="N", tranb="T")
-    if info < 0:
-        raise np.linalg.LinAlgError(f"trsyl failed ({info})")
-    P = U @ (x / scale) @ U.T
-    Y = None
-    if S2 is not None:
-        C2 = U.T @ (-2.0 * inv.T @ S2 @ inv) @ U
-        y, scale, info = trsyl(T, T, C2, trana="T", tranb="N")
-        if info < 0:
-            raise np.linalg.LinAlgError(f"trsyl failed ({info})")
-        Y = U @ (y / scale) @ U.T
-    return P, Y
 
 
 def per_av_error_covariance(scenario: Scenario, design: "Design") -> np.ndarray | None:

@@ -15,8 +15,7 @@ from itsobs_mesh.analysis.decomposition import hdv_blocks
 from itsobs_mesh.analysis.failures import SingleFailure, single_failures
 from itsobs_mesh.design.blas import blas_threads
 from itsobs_mesh.design.bounds import _detectable
-from itsobs_mesh.design.certificate import certify
-from itsobs_mesh.design.covariance import steady_state
+from itsobs_mesh.design.covariance import block_solution, blocks_steady_state
 from itsobs_mesh.design.record import Design, json_number
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario
@@ -114,10 +113,14 @@ def fault_cases(scenario: Scenario, design: Design, only_connected: bool = True)
 def _fault_case(scenario: Scenario, design: Design, failure: SingleFailure, fnet: Network, sc: bool) -> FaultCase:
     blocks = hdv_blocks(scenario, design.weights, fnet)
     lost = hdvs_lost(scenario, fnet)
-    certs = [certify(b, design.gains[:, h]) for h, b in enumerate(blocks)]
+    # one Lyapunov pair per uncoupled coordinate group gives each block's certificate and covariance
+    solved = [block_solution(b, design.gains[:, h]) for h, b in enumerate(blocks)]
+    certs = [c for c, _ in solved]
     rho = max(c.rho for c in certs)
     ok = all(c.certified for c in certs)
-    mse_max = float(np.nanmax(steady_state(scenario, design, fnet).mse)) if rho < 1.0 and ok else float("inf")
+    mse_max = float("inf")
+    if rho < 1.0 and ok:
+        mse_max = float(np.nanmax(blocks_steady_state(scenario, blocks, [P for _, P in solved]).mse))
     reason = ""
     if not sc:
         reason = "network not strongly connected"

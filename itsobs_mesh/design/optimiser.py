@@ -55,6 +55,12 @@ Progress = Callable[[int, int, str], None]  # (problems done, problems in total 
 
 BLEND_GRID = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.05, 0.0)  # fractions from local gains to the optimum
 ACTIVE_SET_ROUNDS = 6
+# effort "full" runs L-BFGS up to 3000 iterations with ftol 1e-10, and stops earlier once 100 iterations
+# together gained less than 1e-6 of the cost: past that point highway-32's problems crawl (1e-7 per 100
+# iterations) at one Lyapunov pair per iteration.  Fast's stopping rule (300 iterations, three in a row
+# below 1e-7) always fires first on the same path, so from each start full's nominal optimum is never
+# worse than fast's.
+FULL_STALL = (100, 1e-6)
 # the discount homotopy of one fault-tolerant redesign (from a start that some failure leaves unstable):
 # every stage costs its iterations on every active case, so it gets a budget; when no structured gain
 # stabilises every case it stalls anyway, and the design then says which HDV stays uncovered
@@ -140,6 +146,7 @@ class _Designer:
         self.objective = objective
         self.maxiter = 300 if effort == "fast" else 3000
         self.ftol = 1e-7 if effort == "fast" else 1e-10
+        self.stall = None if effort == "fast" else FULL_STALL
         self.net = Network.from_scenario(scenario)
         self.n, self.N = len(scenario.avs), len(scenario.hdvs)
         self.m = scenario.motion_model().m
@@ -220,7 +227,7 @@ class _Designer:
         Kp = []
         for s, K in zip(prob.subs, Kloc):
             fixed = Problem([s], prob.cases, self.adj, False)
-            sol = solve(fixed, fixed.pack_gains([K]), self.maxiter, ftol=self.ftol)
+            sol = solve(fixed, fixed.pack_gains([K]), self.maxiter, ftol=self.ftol, stall=self.stall)
             Kp.append(fixed.gains(sol.x)[0] if sol.stable else K)
         return np.concatenate([prob.pack_gains(Kp), th0])
 
@@ -261,6 +268,7 @@ class _Designer:
                 ftol=self.ftol,
                 max_stages=max_stages,
                 stage_iter=stage_iter,
+                stall=self.stall,
             )
             if best is None or (sol.stable and (not best.stable or sol.J < best.J)):
                 best = sol

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from itsobs_mesh.design.covariance import dlyap_pair
+from itsobs_mesh.design.lyapunov import dlyap_pair
 from itsobs_mesh.design.subproblems import MIN_WEIGHT, Case, Sub, SubCase, sub_case
 
 

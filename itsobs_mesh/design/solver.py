@@ -18,12 +18,25 @@ import numpy as np
 from itsobs_mesh.design.problem import Problem
 
 
-def lbfgs(fun, x0: np.ndarray, maxiter: int, ftol: float = 1e-10, memory: int = 12):
-    """L-BFGS with Armijo backtracking; ``fun`` returns (inf, None) outside the feasible (stable) set."""
+def lbfgs(
+    fun,
+    x0: np.ndarray,
+    maxiter: int,
+    ftol: float = 1e-10,
+    memory: int = 12,
+    stall: tuple[int, float] | None = None,
+):
+    """L-BFGS with Armijo backtracking; ``fun`` returns (inf, None) outside the feasible (stable) set.
+
+    Stops after ``maxiter`` iterations, after three in a row that each improve f by less than ``ftol``
+    (relative), or, with ``stall = (w, tol)``, once the last w iterations together improved it by less than
+    tol (relative): a slow crawl whose remaining gain is not worth its Lyapunov solves.
+    """
     x = x0.copy()
     f, g = fun(x)
     if not np.isfinite(f):
         return x, f, 0
+    history = [f]
     Ss: list[np.ndarray] = []
     Ys: list[np.ndarray] = []
     small = 0
@@ -70,6 +83,11 @@ def lbfgs(fun, x0: np.ndarray, maxiter: int, ftol: float = 1e-10, memory: int = 
         small = small + 1 if rel < ftol else 0
         if small >= 3 or np.linalg.norm(g, np.inf) < 1e-12:
             break
+        if stall is not None:
+            history.append(f)
+            w, tol = stall
+            if len(history) > w and history[-1 - w] - f < tol * max(abs(f), 1e-300):
+                break
     return x, f, it
 
 
@@ -90,8 +108,10 @@ def solve(
     stage_iter: int = 40,
     max_stages: int = 200,
     ftol: float = 1e-10,
+    stall: tuple[int, float] | None = None,
 ) -> Solve:
-    """Discount homotopy to a stabilising point (if x0 is not), then L-BFGS on the true cost.
+    """Discount homotopy to a stabilising point (if x0 is not), then L-BFGS on the true cost (``stall``: its
+    window stop, ``lbfgs``).
 
     Stage: minimise the cost of the discounted dynamics γΦ (stable at the start of the stage), then raise
     γ so that the stability slack 1 − γρ(Φ) halves — γ grows at every stage while ρ(γΦ) < 1 holds.
@@ -129,7 +149,7 @@ def solve(
                 f"discount homotopy did not reach γ = 1 in {max_stages} stages (ρ = {rho:.5f} ≥ 1)",
                 total,
             )
-    x, J, it = lbfgs(prob.fun, x, maxiter, ftol)
+    x, J, it = lbfgs(prob.fun, x, maxiter, ftol, stall=stall)
     total += it
     rho = prob.rho(x)
     return Solve(x, J, rho, bool(np.isfinite(J) and rho < 1.0), "", total)
