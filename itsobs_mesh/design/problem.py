@@ -23,10 +23,13 @@ def evaluate(F, Q, sc: SubCase, K: np.ndarray, W: np.ndarray, gamma: float, grad
     Phi4 = W[:, None, :, None] * GF[:, :, None, :]
     Phi = Phi4.reshape(na * r, na * r)
     GQ = G @ Q
-    S4 = np.einsum("iac,lbc->ialb", GQ, G)
-    T = np.einsum("iac,iclb->ialb", K, sc.Rt, optimize=True)
-    S4 = S4 + np.einsum("ialc,lbc->ialb", T, K)
-    Sigma = S4.reshape(na * r, na * r)
+    d = na * r
+    # (einsums of the (na, r, na, r) blocks written as matrix products: one BLAS call each)
+    S4 = (GQ.reshape(d, r) @ G.reshape(d, r).T).reshape(na, r, na, r)  # G_i Q G_lᵀ
+    T = np.matmul(K, sc.Rt.reshape(na, r, d))  # K_i Rt_i: (na, r, na·r)
+    TK = np.matmul(T.reshape(na, r, na, r).transpose(2, 0, 1, 3).reshape(na, d, r), K.transpose(0, 2, 1))
+    S4 = S4 + TK.reshape(na, na, r, r).transpose(1, 2, 0, 3)  # + K_i Rt_il K_lᵀ
+    Sigma = S4.reshape(d, d)
     Sigma = 0.5 * (Sigma + Sigma.T)
     diag = np.arange(na)
     Sigma.reshape(na, r, na, r)[diag, :, diag, :] += sc.perturb  # I ⊗ perturbation; constant: gradients unchanged
@@ -45,15 +48,16 @@ def evaluate(F, Q, sc: SubCase, K: np.ndarray, W: np.ndarray, gamma: float, grad
         return None
     if not grad:
         return J, None, None
-    gPhi4 = (2.0 * Y @ Phi @ P).reshape(na, r, na, r)
-    Y4 = Y.reshape(na, r, na, r)
+    gPhi = 2.0 * Y @ Phi @ P
+    gPhi4 = gPhi.reshape(na, r, na, r)
     # ∂J/∂G_i: through Φ (Φ_ij = W_ij G_i γF) and through Σ (G_i Q G_lᵀ)
-    gG = np.einsum("iajb,ij,cb->iac", gPhi4, W, gamma * F)
-    gG += 2.0 * np.einsum("ialb,lbc->iac", Y4, G) @ Q
+    gG = (gPhi4 * W[:, None, :, None]).sum(axis=2) @ (gamma * F).T
+    gG += 2.0 * (Y @ G.reshape(d, r)).reshape(na, r, r) @ Q
     gK = -gG @ np.transpose(sc.D, (0, 2, 1))
-    YK = np.einsum("ialb,lbc->ialc", Y4, K)
-    gK += 2.0 * np.einsum("ialc,lcid->iad", YK, sc.Rt)
-    gW = np.einsum("iajb,iab->ij", gPhi4, GF)
+    YK = np.matmul(Y.reshape(d, na, r).transpose(1, 0, 2), K)  # (l, i·a, c): Σ_b Y_{ia,lb} K_{l,bc}
+    YK = YK.transpose(1, 0, 2).reshape(na, r, d)  # (i, a, l·c)
+    gK += 2.0 * np.matmul(YK, sc.Rt.reshape(d, na, r).transpose(1, 0, 2))  # Σ_lc YK_{ia,lc} Rt_{lc,id}
+    gW = (gPhi4 * GF[:, :, None, :]).sum(axis=(1, 3))
     return J, gK, gW
 
 
