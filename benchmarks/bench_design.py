@@ -4,13 +4,15 @@ and the certificates of every tolerated single failure of Fig. 1.
     python benchmarks/bench_design.py            # everything (several minutes on 2 loaded cores)
     python benchmarks/bench_design.py --quick    # fig1 + small random scenarios + n ≤ 30 timing
     python benchmarks/bench_design.py --n100     # also time n = 100
-    python benchmarks/bench_design.py --only highway32   # `design highway-32 --effort full`, both weight modes
+    python benchmarks/bench_design.py --only highway32   # `design highway-32 --effort fast|full` side by side
     python benchmarks/bench_design.py --only lbfgs       # the hand-written L-BFGS against scipy's L-BFGS-B
 
 Targets: with designed weights every AV's steady-state MSE ≤ 1.05 × its information-delay
 bound on fig1 and random strongly connected scenarios with n ≤ 20; design time for n = 50, 5 HDVs,
 NCA under 60 s, growing no faster than (per-HDV problem size)³; every tolerated failure of fig1 certified;
-``design highway-32 --effort full`` done in minutes (under 600 s), for paper and per-HDV weights.
+``design highway-32 --effort full`` (design and its report of every single failure) done in under 300 s
+for per-HDV weights (the scenario's default) and paper weights, at least as good as ``--effort fast``
+(nominal objective, tolerated failures certified).
 """
 
 from __future__ import annotations
@@ -128,25 +130,46 @@ def timing_section(sizes, modes) -> bool:
     return ok
 
 
-def highway_section(modes=("paper", "per-hdv")) -> bool:
-    """`itsobs-mesh design highway-32 --effort full` for each weight mode: time and what it achieved."""
+def highway_section(modes=("per-hdv", "paper")) -> bool:
+    """`itsobs-mesh design highway-32 --effort fast|full` side by side for each weight mode: what the command
+    does (design, then the report's check of every single failure), its time and what it achieved."""
     s = load_scenario(SCN / "highway-32.toml")
-    print("== highway-32 (32 AVs, 8 HDVs, Singer), effort full: design time, fault tolerance, MSE/delay bound ==")
+    print("== highway-32 (32 AVs, 8 HDVs, Singer): `design --effort fast` vs `--effort full`, side by side ==")
+    print("   design s + report s (every single failure certified) = total s; quality: worst and mean AV MSE /")
+    print("   information-delay bound, nominal objective, tolerated single failures left uncertified")
     ok = True
     for w in modes:
-        t = time.perf_counter()
-        d = D.design_scenario(s, w, effort="full")
-        dt = time.perf_counter() - t
-        rd = ratios(s, d)[0]
-        cases = [c for c in D.fault_cases(s, d) if c.tolerated]
-        bad = sum(1 for c in cases if not c.certified)
+        row = {}
+        for effort in ("fast", "full"):
+            t = time.perf_counter()
+            d = D.design_scenario(s, w, effort=effort)
+            t_design = time.perf_counter() - t
+            t = time.perf_counter()
+            report = D.design_report(s, d)
+            t_report = time.perf_counter() - t
+            rd = ratios(s, d)[0]
+            tol = [c for c in report["fault_cases"] if c["tolerated"]]
+            bad = sum(1 for c in tol if not c["certified"])
+            row[effort] = (d, t_design + t_report, rd, bad)
+            print(
+                f"  {w:8s} {effort:4s} {t_design:7.1f} + {t_report:5.1f} = {t_design + t_report:7.1f} s  "
+                f"{'certified' if d.certified else 'NOT certified'} rho={d.spectral_radius:.6f}  "
+                f"worst {rd.max():.6f} mean {rd.mean():.6f}  objective {d.objective:.8f}  "
+                f"uncertified tolerated failures {bad}/{len(tol)}  {d.method}"
+                + (f"\n                note: {d.reason}" if d.reason else ""),
+                flush=True,
+            )
+        (df, tf, rf, bf), (dF, tF, rF, bF) = row["fast"], row["full"]
+        # at least as good: no more uncovered failures, and then (unless it covers more) no worse worst AV
+        good = dF.stable and bF <= bf and (bF < bf or rF.max() <= rf.max() * (1 + 1e-6))
         print(
-            f"  {w:9s} {dt:8.1f} s  rho={d.spectral_radius:.6f} {'certified' if d.certified else 'NOT certified'}  "
-            f"max MSE/delay = {rd.max():.3f}  tolerated failures uncertified: {bad}/{len(cases)}  {d.method}"
-            + (f"\n            note: {d.reason}" if d.reason else ""),
+            f"  {w:8s} full vs fast: time {tF / tf:5.2f}x  worst ratio {rF.max() / rf.max():.6f}x  "
+            f"mean ratio {rF.mean() / rf.mean():.6f}x  objective {dF.objective / df.objective:.6f}x  "
+            f"uncertified {bF} vs {bf}  {'full at least as good' if good else 'FULL WORSE'}  "
+            f"{'full under 300 s' if tF < 300.0 else 'FULL OVER 300 s'}",
             flush=True,
         )
-        ok &= bool(d.stable and dt < 600.0)
+        ok &= bool(good and tF < 300.0)
     return ok
 
 
