@@ -97,9 +97,20 @@ def block_closed_loop(block: HdvBlock, K: np.ndarray) -> np.ndarray:
 
 
 def block_spectral_radius(block: HdvBlock, K: np.ndarray) -> float:
-    """ρ((I − K D_C)(W_h⊗A_h)) of one HDV block over its alive AVs; K is (n, m, m)."""
+    """ρ((I − K D_C)(W_h⊗A_h)) of one HDV block over its alive AVs; K is (n, m, m).  The eigenvalues are
+    those of its uncoupled coordinate groups (``lyapunov.state_groups``), identical groups once."""
     Phi = block_closed_loop(block, K)
-    return float(np.max(np.abs(np.linalg.eigvals(Phi)))) if Phi.size else 0.0
+    if not Phi.size:
+        return 0.0
+    seen: set[bytes] = set()
+    rho = 0.0
+    for idx in state_groups(block.m, Phi):
+        sub = Phi[np.ix_(idx, idx)]
+        key = sub.tobytes()
+        if key not in seen:
+            seen.add(key)
+            rho = max(rho, float(np.max(np.abs(np.linalg.eigvals(sub)))))
+    return rho
 
 
 def certify(block: HdvBlock, K: np.ndarray) -> Certificate:

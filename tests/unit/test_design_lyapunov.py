@@ -46,9 +46,11 @@ def test_group_split_equals_the_whole_block_solve(mode):
             if whole.rho >= 1.0:  # an unobservable mode: eigenvalues of its Jordan block at 1 are only
                 # accurate to ~eps^(1/3), in either solve; neither certifies it
                 assert cert.rho == pytest.approx(whole.rho, abs=1e-5)
+                assert D.block_spectral_radius(b, K) == pytest.approx(whole.rho, abs=1e-5)
                 assert not cert.certified and not whole.certified and np.all(np.isinf(P))
                 continue
             assert cert.rho == pytest.approx(whole.rho, abs=1e-9)
+            assert D.block_spectral_radius(b, K) == pytest.approx(whole.rho, abs=1e-9)
             assert cert.certified == whole.certified
             assert cert.lyapunov_bound == pytest.approx(whole.lyapunov_bound, abs=1e-9)
             assert cert.residual < 1e-9 and whole.residual < 1e-9
