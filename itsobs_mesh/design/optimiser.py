@@ -413,8 +413,14 @@ class _Designer:
             starts = [lambda x=x: x]
             if prob.free:
                 starts += [(lambda x=x, b=b: problem.blend_uniform(x, b)) for b in (0.2, 0.5)]
+            # once stable, a short descent on the cases' costs is enough: the barrier descent optimises
             sol = self.best_solution(
-                problem, starts, first_stable=True, max_stages=REDESIGN_STAGES, stage_iter=REDESIGN_STAGE_ITER
+                problem,
+                starts,
+                first_stable=True,
+                max_stages=REDESIGN_STAGES,
+                stage_iter=REDESIGN_STAGE_ITER,
+                maxiter=REDESIGN_STAGE_ITER,
             )
             if not sol.stable:
                 return None
@@ -457,7 +463,10 @@ class _Designer:
             more = [k for k in np.flatnonzero(rhos >= 1.0) if k not in active]
             if not more:
                 return best.x
-            active = sorted(set(active) | set(more))  # and again from the feasible start
+            active = sorted(set(active) | set(more))
+            # again, from the point nearest this round's optimum that every case keeps stable (a warm start;
+            # the barrier needs a feasible one)
+            x0 = furthest_stable(all_cases, x0, best.x)
         notes.append(f"fault-tolerant redesign for HDV {hdvs}: the set of unstable single failures did not settle")
         return None
 
@@ -502,20 +511,27 @@ def blend_towards_local(results: list, tcases: list, adj: np.ndarray) -> list[tu
             out.append((prob, xr + t * (x - xr), False))
             continue
 
-        def stable(t: float) -> bool:
-            return t == 0.0 or p_all.all_stable(xr + t * (x - xr))
-
-        lo, hi = 0.0, 1.0  # stable at lo, not at hi
-        for t in BLEND_GRID:
-            if stable(t):
-                lo = t
-                break
-            hi = t
-        for _ in range(5):  # refine to 1/32 of the grid step
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if stable(mid) else (lo, mid)
-        out.append((prob, xr + lo * (x - xr), True))
+        out.append((prob, furthest_stable(p_all, xr, x), True))
     return out
+
+
+def furthest_stable(p_all: Problem, x_ok: np.ndarray, x_to: np.ndarray) -> np.ndarray:
+    """x_ok + t (x_to − x_ok) with the largest t of BLEND_GRID, then bisected to 1/32 of its step, that is
+    stable on every case of ``p_all`` (x_ok is; x_to is not)."""
+
+    def stable(t: float) -> bool:
+        return t == 0.0 or p_all.all_stable(x_ok + t * (x_to - x_ok))
+
+    lo, hi = 0.0, 1.0  # stable at lo, not at hi
+    for t in BLEND_GRID:
+        if stable(t):
+            lo = t
+            break
+        hi = t
+    for _ in range(5):  # refine to 1/32 of the grid step
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if stable(mid) else (lo, mid)
+    return x_ok + lo * (x_to - x_ok)
 
 
 def local_start(prob: Problem, adj: np.ndarray) -> np.ndarray:
