@@ -55,6 +55,12 @@ Progress = Callable[[int, int, str], None]  # (problems done, problems in total 
 
 BLEND_GRID = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.05, 0.0)  # fractions from local gains to the optimum
 ACTIVE_SET_ROUNDS = 6
+# effort "full" runs L-BFGS up to 3000 iterations with ftol 1e-10, and stops earlier once 100 iterations
+# together gained less than 1e-6 of the cost: past that point highway-32's problems crawl (1e-7 per 100
+# iterations) at one Lyapunov pair per iteration.  Fast's stopping rule (300 iterations, three in a row
+# below 1e-7) always fires first on the same path, so from each start full's nominal optimum is never
+# worse than fast's.
+FULL_STALL = (100, 1e-6)
 # the discount homotopy of one fault-tolerant redesign (from a start that some failure leaves unstable):
 # every stage costs its iterations on every active case, so it gets a budget; when no structured gain
 # stabilises every case it stalls anyway, and the design then says which HDV stays uncovered
@@ -140,6 +146,7 @@ class _Designer:
         self.objective = objective
         self.maxiter = 300 if effort == "fast" else 3000
         self.ftol = 1e-7 if effort == "fast" else 1e-10
+        self.stall = None if effort == "fast" else FULL_STALL
         self.net = Network.from_scenario(scenario)
         self.n, self.N = len(scenario.avs), len(scenario.hdvs)
         self.m = scenario.motion_model().m
@@ -220,7 +227,7 @@ class _Designer:
         Kp = []
         for s, K in zip(prob.subs, Kloc):
             fixed = Problem([s], prob.cases, self.adj, False)
-            sol = solve(fixed, fixed.pack_gains([K]), self.maxiter, ftol=self.ftol)
+            sol = solve(fixed, fixed.pack_gains([K]), self.maxiter, ftol=self.ftol, stall=self.stall)
             Kp.append(fixed.gains(sol.x)[0] if sol.stable else K)
         return np.concatenate([prob.pack_gains(Kp), th0])
 
@@ -261,6 +268,7 @@ class _Designer:
                 ftol=self.ftol,
                 max_stages=max_stages,
                 stage_iter=stage_iter,
+                stall=self.stall,
             )
             if best is None or (sol.stable and (not best.stable or sol.J < best.J)):
                 best = sol
@@ -405,8 +413,14 @@ class _Designer:
             starts = [lambda x=x: x]
             if prob.free:
                 starts += [(lambda x=x, b=b: problem.blend_uniform(x, b)) for b in (0.2, 0.5)]
+            # once stable, a short descent on the cases' costs is enough: the barrier descent optimises
             sol = self.best_solution(
-                problem, starts, first_stable=True, max_stages=REDESIGN_STAGES, stage_iter=REDESIGN_STAGE_ITER
+                problem,
+                starts,
+                first_stable=True,
+                max_stages=REDESIGN_STAGES,
+                stage_iter=REDESIGN_STAGE_ITER,
+                maxiter=REDESIGN_STAGE_ITER,
             )
             if not sol.stable:
                 return None
@@ -449,7 +463,10 @@ class _Designer:
             more = [k for k in np.flatnonzero(rhos >= 1.0) if k not in active]
             if not more:
                 return best.x
-            active = sorted(set(active) | set(more))  # and again from the feasible start
+            active = sorted(set(active) | set(more))
+            # again, from the point nearest this round's optimum that every case keeps stable (a warm start;
+            # the barrier needs a feasible one)
+            x0 = furthest_stable(all_cases, x0, best.x)
         notes.append(f"fault-tolerant redesign for HDV {hdvs}: the set of unstable single failures did not settle")
         return None
 
@@ -494,20 +511,27 @@ def blend_towards_local(results: list, tcases: list, adj: np.ndarray) -> list[tu
             out.append((prob, xr + t * (x - xr), False))
             continue
 
-        def stable(t: float) -> bool:
-            return t == 0.0 or p_all.all_stable(xr + t * (x - xr))
-
-        lo, hi = 0.0, 1.0  # stable at lo, not at hi
-        for t in BLEND_GRID:
-            if stable(t):
-                lo = t
-                break
-            hi = t
-        for _ in range(5):  # refine to 1/32 of the grid step
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if stable(mid) else (lo, mid)
-        out.append((prob, xr + lo * (x - xr), True))
+        out.append((prob, furthest_stable(p_all, xr, x), True))
     return out
+
+
+def furthest_stable(p_all: Problem, x_ok: np.ndarray, x_to: np.ndarray) -> np.ndarray:
+    """x_ok + t (x_to − x_ok) with the largest t of BLEND_GRID, then bisected to 1/32 of its step, that is
+    stable on every case of ``p_all`` (x_ok is; x_to is not)."""
+
+    def stable(t: float) -> bool:
+        return t == 0.0 or p_all.all_stable(x_ok + t * (x_to - x_ok))
+
+    lo, hi = 0.0, 1.0  # stable at lo, not at hi
+    for t in BLEND_GRID:
+        if stable(t):
+            lo = t
+            break
+        hi = t
+    for _ in range(5):  # refine to 1/32 of the grid step
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if stable(mid) else (lo, mid)
+    return x_ok + lo * (x_to - x_ok)
 
 
 def local_start(prob: Problem, adj: np.ndarray) -> np.ndarray:
