@@ -24,6 +24,7 @@ import numpy as np
 from itsobs_mesh.analysis.alarms import AlarmTracker
 from itsobs_mesh.analysis.observability import analyse_network
 from itsobs_mesh.campaign.execute import Group, RunData, evaluate_group
+from itsobs_mesh.campaign.network_plan import PLAN_CACHE, NetworkPlan
 from itsobs_mesh.campaign.runs import RunSpec
 from itsobs_mesh.delivery import loss_draw
 from itsobs_mesh.estimation.gate import NeighbourGate
@@ -35,6 +36,7 @@ from itsobs_mesh.sim.world import World, initial_estimate, sensor_models
 
 MAX_BATCH_RUNS = 512
 DRAW_BLOCK = 256  # steps of random numbers drawn per run at a time
+NETWORK_MIN_RUNS = 8  # runs sharing a configuration that earn it a network plan (or seen this often)
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,14 @@ class _Sensors:
         self.C = np.vstack([sm.C for sm in rows]) if rows else np.zeros((0, dim))
         self.sigma = np.concatenate([sm.sigma for sm in rows]) if rows else np.zeros(0)
         self.meas_of = {i: Measurement(np.zeros(0), sensors[av_ids[i]].C, sensors[av_ids[i]].R) for i in self.sensing}
+        self.column = {l: t for t, l in enumerate(self.sensing)}  # a sensing AV's block of the gate's columns
+        N, m = len(scenario.hdvs), dim // max(len(scenario.hdvs), 1)
+        # the component -> (sensing AV, HDV) map of every reading, as NeighbourGate._stacked builds it per AV
+        self.G_all = np.zeros((self.C.shape[0], len(self.sensing) * N))
+        for l in self.sensing:
+            lo, hi = self.offsets[l]
+            senses = np.abs(self.C[lo:hi].reshape(hi - lo, N, m)).sum(axis=2) > 0
+            self.G_all[lo:hi, self.column[l] * N : (self.column[l] + 1) * N] = senses
 
 
 class _Batch:
@@ -163,9 +173,15 @@ class _Batch:
         self.x = np.stack([w.x for w in worlds])
         self.est = np.tile(initial_estimate(scenario), (R, n, 1))
         self.has = np.ones((R, n), dtype=bool)
-        self.mse = np.full((R, steps + 1, n), np.nan)
-        self.err = np.full((R, steps + 1, n, N), np.nan)
-        self.kept = np.full((R, steps + 1, n, dim), np.nan) if keep_estimates else None
+        # step-major while running: a step writes one contiguous slab (result() hands them run-major)
+        self.mse = np.empty((steps + 1, R, n))
+        self.err = np.empty((steps + 1, R, n, N))
+        self.kept = np.empty((steps + 1, R, n, dim)) if keep_estimates else None
+        self.mean_m, self.mean_N = np.full(params.m, 1.0 / params.m), np.full(N, 1.0 / N)
+        self.gate_on = gate
+        self.CA_T = np.ascontiguousarray((self.sensors.C @ self.A_big).T)  # every reading's C_l A, once
+        self.plans: dict[bytes, NetworkPlan] = {}
+        self.seen: dict[bytes, int] = {}
         self._record(0)
         self.states = [FaultState() for _ in range(R)]
         self.by_step: list[dict[int, list[FaultSpec]]] = []
@@ -182,15 +198,15 @@ class _Batch:
         self.faulted = np.zeros(R, dtype=bool)
 
     def _record(self, k: int) -> None:
-        R, n, N, m = self.R, self.n, self.N, self.m
         d = self.est - self.x[:, None, :]
         d *= d
-        e = d.reshape(R, n, N, m).mean(axis=3)  # per-HDV MSE; the AV's MSE is their mean (m states each)
-        e[~self.has] = np.nan
-        self.err[:, k] = e
-        self.mse[:, k] = e.mean(axis=2)
+        e = self.err[k]  # per-HDV MSE (the mean over its m states); the AV's MSE is their mean
+        np.matmul(d.reshape(-1, self.m), self.mean_m, out=e.reshape(-1))
+        if not self.has.all():
+            e[~self.has] = np.nan
+        np.matmul(e, self.mean_N, out=self.mse[k])
         if self.kept is not None:
-            self.kept[:, k] = np.where(self.has[:, :, None], self.est, np.nan)
+            self.kept[k] = np.where(self.has[:, :, None], self.est, np.nan)
 
     def _delivery(self, state: FaultState):
         """Per fault state: D[i, j] (j's message reaches i before loss draws), who is active, the lossy arcs."""
@@ -252,14 +268,68 @@ class _Batch:
         Y = self.x @ self.sensors.C.T + self.sensors.sigma * z  # (R, P)
         heard_by, act = self._deliveries(k)
         new, new_has = self.est.copy(), self.has.copy()
-        for st in self.steppers:
-            st.step(self.est, self.has, Y, heard_by, act, self.gstate, new, new_has, self.N, self.m)
+        rest = self._network_step(heard_by, act, Y, new, new_has)
+        if rest is None or len(rest):
+            for st in self.steppers:
+                st.step(self.est, self.has, Y, heard_by, act, self.gstate, new, new_has, self.N, self.m, rest)
         self.est, self.has = new, new_has
         self._record(k)
 
+    def _network_step(self, heard_by, act, Y, new, new_has) -> np.ndarray | None:
+        """Step the runs whose configuration has a network plan (``network_plan.py``); returns the runs
+        left for the per-AV steppers (None: all of them)."""
+        finite = np.isfinite(self.est).all(axis=(1, 2))
+        if not finite.all():  # a zero weight times a non-finite estimate is not zero: those runs go per AV
+            if not finite.any():
+                return None
+        elif heard_by.ndim == 2 and act is None and self.has.all():  # every run in the nominal configuration
+            plan = self._plan(b"nominal", self.R, np.ones(self.n, bool), heard_by, np.ones(self.n, bool))
+            if plan is None:
+                return None
+            plan.step(self.est, Y, slice(None), self.gstate, new, new_has, self.CA_T, self.sensors.G_all)
+            return np.zeros(0, dtype=np.int64)
+        R, n = self.R, self.n
+        live = act if act is not None else np.ones((R, n), dtype=bool)
+        H = (heard_by if heard_by.ndim == 3 else heard_by[None]) & self.has[:, None, :] & live[:, :, None]
+        own = self.has & live
+        packed = np.packbits(np.concatenate([H.reshape(R, -1), own, live], axis=1), axis=1)
+        keys, inverse, counts = np.unique(packed, axis=0, return_inverse=True, return_counts=True)
+        order = np.argsort(inverse.ravel(), kind="stable")
+        rest = [order[:0]]
+        for u, runs in enumerate(np.split(order, np.cumsum(counts)[:-1])):
+            if not finite.all():
+                rest.append(runs[~finite[runs]])
+                runs = runs[finite[runs]]
+                if not len(runs):
+                    continue
+            r0 = int(runs[0])
+            plan = self._plan(keys[u].tobytes(), len(runs), own[r0], H[r0], live[r0])
+            if plan is None:
+                rest.append(runs)
+                continue
+            plan.step(self.est, Y, runs, self.gstate, new, new_has, self.CA_T, self.sensors.G_all)
+        return np.sort(np.concatenate(rest))
+
+    def _plan(self, key: bytes, runs: int, own, heard, live) -> NetworkPlan | None:
+        """The configuration's network plan: built when enough runs share it or it keeps recurring."""
+        plan = self.plans.get(key)
+        if plan is None:
+            seen = self.seen[key] = self.seen.get(key, 0) + 1
+            if runs < NETWORK_MIN_RUNS and seen < 3:
+                if len(self.seen) > 100 * PLAN_CACHE:
+                    self.seen.clear()
+                return None
+            if len(self.plans) >= PLAN_CACHE:
+                self.plans.clear()
+            plan = self.plans[key] = NetworkPlan(
+                self.steppers, self.gstate, self.sensors.column, self.sensors.C.shape[0], own, heard, live, self.gate_on
+            )
+        return plan
+
     def result(self) -> BatchResult:
         alarms = [[a.to_json() for a in t.alarms] for t in self.trackers]
-        return BatchResult(self.err, self.mse, self.kept, alarms)
+        kept = None if self.kept is None else np.moveaxis(self.kept, 0, 1)
+        return BatchResult(np.moveaxis(self.err, 0, 1), np.moveaxis(self.mse, 0, 1), kept, alarms)
 
 
 @dataclass(frozen=True)
@@ -309,31 +379,36 @@ class _AvStepper:
         self.cases[key] = c
         return c
 
-    def step(self, est, has, Y, heard_by, live, gstate, new, new_has, N, m) -> None:
+    def step(self, est, has, Y, heard_by, live, gstate, new, new_has, N, m, sel=None) -> None:
+        """AV i's posterior in the runs ``sel`` (run indices; None: all), grouped by case."""
         i = self.i
-        R = est.shape[0]
-        own = has[:, i]
+        rows = slice(None) if sel is None else sel
+        own = has[rows, i]
         if len(self.nb):
-            rows = heard_by[:, i, self.nb] if heard_by.ndim == 3 else heard_by[i, self.nb][None, :]
-            heard = rows & has[:, self.nb]
+            if heard_by.ndim == 3:
+                hb = heard_by[:, i, self.nb] if sel is None else heard_by[sel, i][:, self.nb]
+            else:
+                hb = heard_by[i, self.nb][None, :]
+            heard = hb & has[rows][:, self.nb]
             codes = heard.astype(np.int64) @ self.weights
         else:
-            codes = np.zeros(R, dtype=np.int64)
+            codes = np.zeros(own.shape[0], dtype=np.int64)
         key = codes * 2 + own
         if live is not None:
-            key = np.where(live[:, i], key, -1)
+            key = np.where(live[rows, i], key, -1)
         first = int(key[0])
         if (key == first).all():
-            groups = [(first, slice(None))]
+            groups = [(first, rows)]
         else:
-            groups = [(int(k), np.flatnonzero(key == k)) for k in np.unique(key)]
+            everyone = np.arange(has.shape[0]) if sel is None else sel
+            groups = [(int(k), everyone[key == k]) for k in np.unique(key)]
         for k, runs in groups:
             if k < 0:
                 continue
             c = self.case(bool(k & 1), k >> 1)
             if c is None:
                 continue
-            X = est[runs][:, c.usable] if not isinstance(runs, slice) else est[:, c.usable]
+            X = est[runs][:, c.usable]
             Yr = Y[runs]
             if c.gated:
                 X = _gate(self.gate_obj, self.params, i, self.meas_of, c, X, Yr, gstate, runs, N, m)
@@ -346,8 +421,9 @@ class _AvStepper:
 
 class _GateState:
     """Every run's ``NeighbourGate`` state, as arrays: the learnt scales s_lh per (run, AV, source, HDV), the
-    number of steps each AV's gate has judged, the step each source was last among them, and which set of
-    sources the gate held at its last judgement (``key``: -1 none yet)."""
+    number of steps each AV's gate has judged, the step each source was last among them (written, as the
+    gate does, when the set of sources changes), and which set of sources the gate held at its last
+    judgement (``key``: -1 none yet)."""
 
     def __init__(self, R: int, n: int, N: int):
         self.scale = np.full((R, n, n, N), np.nan)
@@ -355,6 +431,7 @@ class _GateState:
         self.last = np.full((R, n, n), -(1 << 40), dtype=np.int64)
         self.key = np.full((R, n), -1, dtype=np.int64)
         self.keys: dict[tuple, int] = {}
+        self.sources: list[tuple] = []  # key id -> its sources
 
     def reset(self, r: int, a: int) -> None:
         """A restarted AV is a new process: its gate starts afresh."""
@@ -364,7 +441,25 @@ class _GateState:
         self.key[r, a] = -1
 
     def key_id(self, src: tuple) -> int:
-        return self.keys.setdefault(src, len(self.keys))
+        kid = self.keys.setdefault(src, len(self.keys))
+        if kid == len(self.sources):
+            self.sources.append(src)
+        return kid
+
+    def sources_changed(self, runs: np.ndarray, me: int, src: tuple, kid: int, calls: np.ndarray, forget: float):
+        """AV ``me`` judges by a new set of sources ``src`` in ``runs`` (its clock now ``calls``): the old set
+        was last heard at the judgement before, and a source unheard for longer than the scales' memory
+        starts afresh (``NeighbourGate._scales``)."""
+        old = self.key[runs, me]
+        for k in np.unique(old[old >= 0]):
+            rk = old == k
+            self.last[runs[rk][:, None], me, np.array(self.sources[k])[None, :]] = (calls[rk] - 1)[:, None]
+        cols = np.array(src)
+        stale = (calls[:, None] - self.last[runs, me][:, cols]) > 1.0 / forget
+        sc = self.scale[runs, me][:, cols]
+        sc[stale] = np.nan
+        self.scale[runs[:, None], me, cols[None, :]] = sc
+        self.key[runs, me] = kid
 
 
 def _gate(gate_obj, params, me, meas_of, c: _Case, X, Yr, gs: _GateState, runs, N, m):
@@ -379,23 +474,14 @@ def _gate(gate_obj, params, me, meas_of, c: _Case, X, Yr, gs: _GateState, runs, 
     calls = gs.calls[rows, me]
     kid = gs.key_id(c.src)
     changed = gs.key[rows, me] != kid
-    if changed.any():  # a new set of sources: a source unheard for longer than the memory starts afresh
-        memory = 1.0 / gate_obj.forget
-        ch = np.arange(gs.key.shape[0])[rows][changed]
-        stale = (calls[changed, None] - gs.last[ch, me][:, src]) > memory
-        sc = gs.scale[ch, me][:, src]
-        sc[stale] = np.nan
-        gs.scale[ch[:, None], me, np.array(src)[None, :]] = sc
-        gs.key[ch, me] = kid
-    if sl:
-        gs.last[:, me, src] = calls[:, None]
-        s_all = gs.scale[:, me, src]
-    else:
-        gs.last[runs[:, None], me, np.array(src)[None, :]] = calls[:, None]
-        s_all = gs.scale[runs, me][:, src]
-    r = X @ CAT
+    if changed.any():  # a new set of sources
+        gs.sources_changed(np.arange(gs.key.shape[0])[rows][changed], me, c.src, kid, calls[changed], gate_obj.forget)
+    s_all = gs.scale[:, me, src] if sl else gs.scale[runs, me][:, src]
+    Rg, J = X.shape[:2]
+    r = (X.reshape(Rg * J, -1) @ CAT).reshape(Rg, J, -1)  # (2-D products: numpy's 3-D ones miss BLAS)
     r -= Yr[:, c.src_index][:, None, :]
-    e2 = (r * r) @ G  # (Rg, J, S·N)
+    r *= r
+    e2 = (r.reshape(Rg * J, -1) @ G).reshape(Rg, J, -1)  # (Rg, J, S·N)
     own2 = e2[:, me_row]
     s_all = s_all.reshape(own2.shape)
     s_all = np.where(np.isnan(s_all), own2, s_all)
@@ -408,7 +494,6 @@ def _gate(gate_obj, params, me, meas_of, c: _Case, X, Yr, gs: _GateState, runs, 
         gs.scale[runs[:, None], me, np.array(src)[None, :]] = upd
     if not wild.any():
         return X
-    J = X.shape[1]
     w = wild.reshape(X.shape[0], J, len(src), N).any(axis=2)  # (Rg, J, N)
     Xb = X.reshape(X.shape[0], J, N, m)
     Xb = np.where(w[..., None], Xb[:, me_row][:, None], Xb)
