@@ -25,7 +25,7 @@ from itsobs_mesh.analysis.alarms import AlarmTracker
 from itsobs_mesh.analysis.observability import analyse_network
 from itsobs_mesh.campaign.execute import Group, RunData, evaluate_group
 from itsobs_mesh.campaign.network_plan import PLAN_CACHE, NetworkPlan
-from itsobs_mesh.campaign.runs import RunSpec
+from itsobs_mesh.campaign.runs import RunSpec, TopologyVerdicts
 from itsobs_mesh.delivery import loss_draw
 from itsobs_mesh.estimation.gate import NeighbourGate
 from itsobs_mesh.estimation.observer import Measurement, StepPlans
@@ -110,6 +110,15 @@ def _simulate_batch(scenario, design, seeds, schedules, steps, gate, keep_estima
     return batch.result()
 
 
+def _mean_of_last_axis(a: np.ndarray, out: np.ndarray) -> None:
+    """``out[:] = a.mean(axis=1)`` for a (K, few) array, as column sums (a reduction over a short last axis is
+    several times slower)."""
+    np.copyto(out, a[:, 0])
+    for t in range(1, a.shape[1]):
+        out += a[:, t]
+    out *= 1.0 / a.shape[1]
+
+
 class _Sensors:
     """The sensing AVs' stacked rows: one reading vector per run holds every sensing AV's, in AV order."""
 
@@ -177,7 +186,6 @@ class _Batch:
         self.mse = np.empty((steps + 1, R, n))
         self.err = np.empty((steps + 1, R, n, N))
         self.kept = np.empty((steps + 1, R, n, dim)) if keep_estimates else None
-        self.mean_m, self.mean_N = np.full(params.m, 1.0 / params.m), np.full(N, 1.0 / N)
         self.gate_on = gate
         self.CA_T = np.ascontiguousarray((self.sensors.C @ self.A_big).T)  # every reading's C_l A, once
         self.plans: dict[bytes, NetworkPlan] = {}
@@ -201,10 +209,10 @@ class _Batch:
         d = self.est - self.x[:, None, :]
         d *= d
         e = self.err[k]  # per-HDV MSE (the mean over its m states); the AV's MSE is their mean
-        np.matmul(d.reshape(-1, self.m), self.mean_m, out=e.reshape(-1))
+        _mean_of_last_axis(d.reshape(-1, self.m), e.reshape(-1))
         if not self.has.all():
             e[~self.has] = np.nan
-        np.matmul(e, self.mean_N, out=self.mse[k])
+        _mean_of_last_axis(e.reshape(-1, self.N), self.mse[k].reshape(-1))
         if self.kept is not None:
             self.kept[k] = np.where(self.has[:, :, None], self.est, np.nan)
 
@@ -278,8 +286,11 @@ class _Batch:
     def _network_step(self, heard_by, act, Y, new, new_has) -> np.ndarray | None:
         """Step the runs whose configuration has a network plan (``network_plan.py``); returns the runs
         left for the per-AV steppers (None: all of them)."""
-        finite = np.isfinite(self.est).all(axis=(1, 2))
-        if not finite.all():  # a zero weight times a non-finite estimate is not zero: those runs go per AV
+        finite = np.ones(self.R, dtype=bool)
+        # a zero weight times a non-finite estimate is not zero: such runs go per AV (a sum is finite when
+        # every term is, barring overflow, which only sends runs per AV too)
+        if not np.isfinite(self.est.sum()):
+            finite = np.isfinite(self.est).all(axis=(1, 2))
             if not finite.any():
                 return None
         elif heard_by.ndim == 2 and act is None and self.has.all():  # every run in the nominal configuration
@@ -552,11 +563,12 @@ def _run_batch(batch: list) -> list:
     runs: list[RunSpec] = [r for _, g in batch for r in (g.twin, *g.runs)]
     res = simulate_batch(g0.scenario, g0.design, [r.seed for r in runs], [r.faults for r in runs], g0.steps)
     index = {r.run: t for t, r in enumerate(runs)}
+    verdicts = TopologyVerdicts(g0.scenario, g0.design)  # the batch's groups share scenario and design
     out = []
     for i, g in batch:
         data = {}
         for r in (g.twin, *g.runs):
             t = index[r.run]
             data[r.run] = RunData(res.hdv_error[t], res.mse[t], res.alarms[t])
-        out.append((i, evaluate_group(g, data)))
+        out.append((i, evaluate_group(g, data, verdicts)))
     return out

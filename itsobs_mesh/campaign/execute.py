@@ -70,10 +70,12 @@ def simulate_run(scenario: Scenario, design: Any, run: RunSpec, steps: int) -> R
     return RunData(r.hdv_error, r.mse, [a.to_json() for a in r.alarms])
 
 
-def evaluate_group(group: Group, data: dict[str, RunData]) -> GroupResult:
-    """Rows, series and invariant violations of a finished group (``data`` by run id)."""
+def evaluate_group(group: Group, data: dict[str, RunData], verdicts: TopologyVerdicts | None = None) -> GroupResult:
+    """Rows, series and invariant violations of a finished group (``data`` by run id); ``verdicts``: a cache
+    of the group's scenario and design shared with other groups of them (topologies recur)."""
     s = group.scenario
-    verdicts = TopologyVerdicts(s, group.design)
+    if verdicts is None:
+        verdicts = TopologyVerdicts(s, group.design)
     base = Network.from_scenario(s)
     rows: list[dict] = []
     series: dict[str, dict] = {}

@@ -245,13 +245,14 @@ def downsample(series: np.ndarray, points: int = SERIES_POINTS) -> tuple[np.ndar
     T = series.shape[0]
     size = max(1, math.ceil(T / points))
     idx = np.arange(0, T, size)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            blocks = [np.nanmean(series[i : i + size], axis=0) for i in idx]
-    return idx + 1, np.array(blocks)
+    padded = np.full((len(idx) * size,) + series.shape[1:], np.nan)  # the last block is short: NaN-padded
+    padded[:T] = series
+    blocks = padded.reshape((len(idx), size) + series.shape[1:])
+    finite = np.isfinite(blocks)
+    count = finite.sum(axis=1)
+    with np.errstate(all="ignore"):  # an all-NaN block is NaN (0 / 0)
+        means = np.where(finite, blocks, 0.0).sum(axis=1) / count
+    return idx + 1, np.where(count > 0, means, np.nan)
 
 
 def params_json(point: tuple[tuple[str, Any], ...]) -> str:
