@@ -24,7 +24,7 @@ import numpy as np
 from itsobs_mesh.analysis.alarms import AlarmTracker
 from itsobs_mesh.analysis.observability import analyse_network
 from itsobs_mesh.campaign.execute import Group, RunData, evaluate_group
-from itsobs_mesh.campaign.network_plan import PLAN_CACHE, NetworkPlan
+from itsobs_mesh.campaign.network_plan import PLAN_CACHE, NetworkPlan, Residuals
 from itsobs_mesh.campaign.runs import RunSpec, TopologyVerdicts
 from itsobs_mesh.delivery import loss_draw
 from itsobs_mesh.estimation.gate import NeighbourGate
@@ -34,7 +34,8 @@ from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import FaultSpec, Scenario
 from itsobs_mesh.sim.world import World, initial_estimate, sensor_models
 
-MAX_BATCH_RUNS = 512
+MAX_BATCH_RUNS = 1024
+MAX_BATCH_BYTES = 1 << 30  # the result series of one batch (per run: (steps+1) × n × (N+1) float64)
 DRAW_BLOCK = 256  # steps of random numbers drawn per run at a time
 NETWORK_MIN_RUNS = 8  # runs sharing a configuration that earn it a network plan (or seen this often)
 
@@ -136,14 +137,6 @@ class _Sensors:
         self.C = np.vstack([sm.C for sm in rows]) if rows else np.zeros((0, dim))
         self.sigma = np.concatenate([sm.sigma for sm in rows]) if rows else np.zeros(0)
         self.meas_of = {i: Measurement(np.zeros(0), sensors[av_ids[i]].C, sensors[av_ids[i]].R) for i in self.sensing}
-        self.column = {l: t for t, l in enumerate(self.sensing)}  # a sensing AV's block of the gate's columns
-        N, m = len(scenario.hdvs), dim // max(len(scenario.hdvs), 1)
-        # the component -> (sensing AV, HDV) map of every reading, as NeighbourGate._stacked builds it per AV
-        self.G_all = np.zeros((self.C.shape[0], len(self.sensing) * N))
-        for l in self.sensing:
-            lo, hi = self.offsets[l]
-            senses = np.abs(self.C[lo:hi].reshape(hi - lo, N, m)).sum(axis=2) > 0
-            self.G_all[lo:hi, self.column[l] * N : (self.column[l] + 1) * N] = senses
 
 
 class _Batch:
@@ -187,7 +180,7 @@ class _Batch:
         self.err = np.empty((steps + 1, R, n, N))
         self.kept = np.empty((steps + 1, R, n, dim)) if keep_estimates else None
         self.gate_on = gate
-        self.CA_T = np.ascontiguousarray((self.sensors.C @ self.A_big).T)  # every reading's C_l A, once
+        self.residuals = Residuals(self.sensors.C, self.sensors.offsets, self.A_big, N, params.m)
         self.plans: dict[bytes, NetworkPlan] = {}
         self.seen: dict[bytes, int] = {}
         self._record(0)
@@ -297,7 +290,7 @@ class _Batch:
             plan = self._plan(b"nominal", self.R, np.ones(self.n, bool), heard_by, np.ones(self.n, bool))
             if plan is None:
                 return None
-            plan.step(self.est, Y, slice(None), self.gstate, new, new_has, self.CA_T, self.sensors.G_all)
+            plan.step(self.est, Y, slice(None), self.gstate, new, new_has, self.residuals)
             return np.zeros(0, dtype=np.int64)
         R, n = self.R, self.n
         live = act if act is not None else np.ones((R, n), dtype=bool)
@@ -318,7 +311,7 @@ class _Batch:
             if plan is None:
                 rest.append(runs)
                 continue
-            plan.step(self.est, Y, runs, self.gstate, new, new_has, self.CA_T, self.sensors.G_all)
+            plan.step(self.est, Y, runs, self.gstate, new, new_has, self.residuals)
         return np.sort(np.concatenate(rest))
 
     def _plan(self, key: bytes, runs: int, own, heard, live) -> NetworkPlan | None:
@@ -333,14 +326,16 @@ class _Batch:
             if len(self.plans) >= PLAN_CACHE:
                 self.plans.clear()
             plan = self.plans[key] = NetworkPlan(
-                self.steppers, self.gstate, self.sensors.column, self.sensors.C.shape[0], own, heard, live, self.gate_on
+                self.steppers, self.gstate, self.residuals, self.sensors.C.shape[0], own, heard, live, self.gate_on
             )
         return plan
 
     def result(self) -> BatchResult:
         alarms = [[a.to_json() for a in t.alarms] for t in self.trackers]
-        kept = None if self.kept is None else np.moveaxis(self.kept, 0, 1)
-        return BatchResult(np.moveaxis(self.err, 0, 1), np.moveaxis(self.mse, 0, 1), kept, alarms)
+        # run-major, each run contiguous: what reads a run (rows, invariants) then stays within its own memory
+        err, mse = (np.ascontiguousarray(np.moveaxis(a, 0, 1)) for a in (self.err, self.mse))
+        kept = None if self.kept is None else np.ascontiguousarray(np.moveaxis(self.kept, 0, 1))
+        return BatchResult(err, mse, kept, alarms)
 
 
 @dataclass(frozen=True)
@@ -535,10 +530,13 @@ def _batches(pending: list) -> list[list]:
         by_key[(g.twin.scenario, g.twin.point, g.steps)].append((i, g))
     out = []
     for items in by_key.values():
+        g0 = items[0][1]
+        n, N = len(g0.scenario.avs), len(g0.scenario.hdvs)
+        cap = max(1, min(MAX_BATCH_RUNS, MAX_BATCH_BYTES // ((g0.steps + 1) * n * (N + 1) * 8)))
         cur, size = [], 0
         for i, g in items:
             runs = 1 + len(g.runs)
-            if cur and size + runs > MAX_BATCH_RUNS:
+            if cur and size + runs > cap:
                 out.append(cur)
                 cur, size = [], 0
             cur.append((i, g))

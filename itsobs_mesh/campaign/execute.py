@@ -89,13 +89,13 @@ def evaluate_group(group: Group, data: dict[str, RunData], verdicts: TopologyVer
         for ph, v in zip(phases, vs):
             win = settled_window(ph, phase_transient(s, ph, v, d.mse), 1)
             lo, hi = win if win is not None else (ph.start + (ph.end - ph.start) // 2, ph.end)
+            means = _finite_means(d.hdv_error[lo : hi + 1])
+            nominals = means if d is twin else _finite_means(twin.hdv_error[lo : hi + 1])
             for a, av in enumerate(s.av_ids):
                 for h, hdv in enumerate(s.hdv_ids):
-                    seg = d.hdv_error[lo : hi + 1, a, h]
-                    ref = twin.hdv_error[lo : hi + 1, a, h]
                     alive = av in v["alive"]
-                    value = _mean(seg) if alive else None
-                    nominal = _mean(ref)
+                    value = means[a][h] if alive else None
+                    nominal = nominals[a][h]
                     pred = v["predicted"]
                     rows.append(
                         {
@@ -129,9 +129,14 @@ def evaluate_group(group: Group, data: dict[str, RunData], verdicts: TopologyVer
     return GroupResult(rows, series, violations, [r.to_json() for r in (group.twin, *group.runs)])
 
 
-def _mean(seg: np.ndarray) -> float | None:
-    f = seg[np.isfinite(seg)]
-    return float(f.mean()) if f.size else None
+def _finite_means(seg: np.ndarray) -> list[list[float | None]]:
+    """Per (AV, HDV) of a (T, n, N) window: the mean of its finite values, None where it has none."""
+    finite = np.isfinite(seg)
+    count = finite.sum(axis=0)
+    total = np.where(finite, seg, 0.0).sum(axis=0)
+    with np.errstate(all="ignore"):
+        mean = total / count
+    return [[float(x) if c else None for x, c in zip(row, crow)] for row, crow in zip(mean, count)]
 
 
 def run_group(group: Group, engine: str = "sim", runtime_options: dict | None = None) -> GroupResult:

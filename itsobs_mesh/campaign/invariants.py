@@ -82,6 +82,7 @@ def check_run(
         out.append(Violation(spec.run, spec.seed, check, detail, sched))
 
     for p, (ph, v) in enumerate(zip(phases, verdicts)):
+        growth = _unbounded_all(hdv_error[ph.start : ph.end + 1], settings.divergence_factor)
         for a, av in enumerate(av_ids):
             if av not in v["alive"]:
                 continue
@@ -94,8 +95,7 @@ def check_run(
                     if back is not None and not _cleared(alarms, hdv, av, ph.start, back, settings.alarm_latency):
                         fail("blind-is-alarmed", f"{av} tracks {hdv} again at step {back} but its alarm is not cleared")
                     continue
-                seg = hdv_error[ph.start : ph.end + 1, a, h]
-                problem = _unbounded(seg, settings.divergence_factor)
+                problem = growth.get((a, h))
                 if problem:
                     fail("tracked-stays-bounded", f"{av}/{hdv} in steps {ph.start}–{ph.end} ({ph.kind}): {problem}")
         if v["certified"] and not ph.degraded:
@@ -116,6 +116,26 @@ def check_run(
                         f"(ratio {measured / predicted:.3g}, allowed [1/{f:g}, {f:g}])",
                     )
     return out
+
+
+def _unbounded_all(seg: np.ndarray, factor: float) -> dict[tuple[int, int], str]:
+    """``_unbounded`` of every (AV, HDV) column of a (T, n, N) phase, by (a, h), only those with a problem:
+    the columns without a NaN screened at once (and judged one by one where near the line), the others one
+    by one."""
+    out: dict[tuple[int, int], str] = {}
+    finite = np.isfinite(seg).all(axis=0)
+    T = seg.shape[0]
+    if T >= 40 and finite.any():
+        q = T // 4
+        second, last = seg[q : 2 * q].mean(axis=0), seg[T - q :].mean(axis=0)
+        near = last > (1 - 1e-9) * factor * np.maximum(second, 1e-12)  # a margin for rounding: then exactly
+        for a, h in np.argwhere(finite & near):
+            out[(int(a), int(h))] = _unbounded(seg[:, a, h], factor)
+    for a, h in np.argwhere(~finite):
+        problem = _unbounded(seg[:, a, h], factor)
+        if problem:
+            out[(int(a), int(h))] = problem
+    return {k: v for k, v in out.items() if v}
 
 
 def _unbounded(seg: np.ndarray, factor: float) -> str | None:

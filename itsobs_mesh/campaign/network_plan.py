@@ -17,6 +17,42 @@ from dataclasses import dataclass
 
 import numpy as np
 
+
+class Residuals:
+    """Every reading's ``C_l A`` with the readings' rows grouped by (sensing AV l, HDV h), so that
+    ‖y_l − C_l A x̂_j‖²_h of every (j, l, h) is one product and one grouped sum (``e2``)."""
+
+    def __init__(self, C: np.ndarray, offsets: dict[int, tuple[int, int]], A_big: np.ndarray, N: int, m: int):
+        groups: dict[tuple[int, int], list[int]] = {}
+        for l in sorted(offsets):
+            lo, hi = offsets[l]
+            for row in range(lo, hi):
+                for h in np.flatnonzero(np.abs(C[row].reshape(N, m)).sum(axis=1) > 0):
+                    groups.setdefault((l, int(h)), []).append(row)  # (a sensor row measures one HDV)
+        self.col_of = {g: c for c, g in enumerate(groups)}  # (l, h) -> column of e2
+        self.ncols = len(groups)
+        # each group padded to the largest with a zero reading row (index P), so the sum is over a fixed axis
+        P = C.shape[0]
+        self.width = max((len(rows) for rows in groups.values()), default=0)
+        self.perm = np.array([rows + [P] * (self.width - len(rows)) for rows in groups.values()], dtype=np.int64)
+        self.perm = self.perm.reshape(-1)
+        CA = np.vstack([C @ A_big, np.zeros((1, C.shape[1]))])
+        self.CA_T = np.ascontiguousarray(CA[self.perm].T)
+
+    def e2(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """(R, n·ncols): ‖y_l − C_l A x̂_j‖² per (run, j, (l, h)) of estimates X (R, n, dim), readings Y (R, P)."""
+        R, n = X.shape[:2]
+        r = (X.reshape(R * n, -1) @ self.CA_T).reshape(R, n, -1)
+        Yp = np.concatenate([Y, np.zeros((R, 1))], axis=1)
+        r -= Yp[:, self.perm][:, None, :]
+        r *= r
+        r = r.reshape(R * n, self.ncols, self.width)
+        e2 = r[:, :, 0].copy()
+        for t in range(1, self.width):
+            e2 += r[:, :, t]
+        return e2.reshape(R, -1)
+
+
 PLAN_CACHE = 256  # configurations kept (fault states and loss patterns come and go)
 PER_HDV_FROM = 4  # HDVs from which the step is a product per HDV rather than one with the whole map
 
@@ -28,7 +64,7 @@ class _GateTests:
     gated: np.ndarray  # AVs whose gate judges
     kids: np.ndarray  # their source-set ids (``_GateState.key_id``)
     srcs: tuple[tuple[int, ...], ...]  # their sources
-    u_e2: np.ndarray  # per scale entry (i, l, h): own innovation's column in e2 flattened over (n, L·N)
+    u_e2: np.ndarray  # per scale entry (i, l, h): own innovation's column in e2 (flattened over (n, ncols))
     u_scale: np.ndarray  # its index in the scale flattened over (n, n, N)
     t_e2: np.ndarray  # per test (i, j, l, h): e2's column of (j, l, h)
     t_u: np.ndarray  # the scale entry it is judged against
@@ -44,7 +80,7 @@ class _GateTests:
 class NetworkPlan:
     """One configuration's step for all AVs: ``step`` writes the posteriors of the runs given."""
 
-    def __init__(self, steppers, gs, sensing_cols: dict[int, int], P: int, own, heard, live, gate_on: bool):
+    def __init__(self, steppers, gs, residuals: Residuals, P: int, own, heard, live, gate_on: bool):
         p = steppers[0].params
         n, N, m, dim = p.n, p.N, p.m, p.dim
         self.n, self.N, self.m, self.dim = n, N, m, dim
@@ -80,9 +116,9 @@ class NetworkPlan:
             self.MT = np.ascontiguousarray(M.reshape(n * dim, n * dim).T)
         self.blocks = M.reshape(n, dim, n, N, m)  # for the gate's corrections
         self.GT = np.ascontiguousarray(G.reshape(n * dim, P).T) if P else None
-        self.tests = _gate_tests(steppers, gs, cases, sensing_cols, N) if gate_on else None
+        self.tests = _gate_tests(steppers, gs, cases, residuals, N) if gate_on and residuals.ncols else None
 
-    def step(self, est, Y, runs, gs, new, new_has, CA_T, G_all) -> None:
+    def step(self, est, Y, runs, gs, new, new_has, residuals: Residuals) -> None:
         """Posteriors of ``runs`` (a slice or run indices) from ``est`` (R, n, dim) and readings ``Y``."""
         X = est[runs]
         Yr = Y[runs]
@@ -90,7 +126,7 @@ class NetworkPlan:
         n, N, m, dim = self.n, self.N, self.m, self.dim
         wild = None
         if self.tests is not None and len(self.tests.gated):
-            wild = self._gate(X, Yr, runs, gs, CA_T, G_all)
+            wild = self._gate(X, Yr, runs, gs, residuals)
         if self.per_hdv:  # (a loop of 2-D products: numpy's stacked matmul does not reach BLAS here)
             Xh = np.ascontiguousarray(X.reshape(Rg, n, N, m).transpose(2, 0, 1, 3)).reshape(N, Rg, n * m)
             post = np.empty((Rg, n, N, m))
@@ -116,11 +152,10 @@ class NetworkPlan:
                 new[runs[:, None], act[None, :]] = post[:, act]
                 new_has[runs[:, None], act[None, :]] = True
 
-    def _gate(self, X, Yr, runs, gs, CA_T, G_all):
+    def _gate(self, X, Yr, runs, gs, residuals: Residuals):
         """The gate of every gated AV for these runs: its clock and source memory, its scales, its tests;
         returns (run rows, AV, neighbour, HDV) of the blocks it drops, or None."""
         t = self.tests
-        Rg = X.shape[0]
         sl = isinstance(runs, slice)
         R = gs.calls.shape[0]
         if sl:
@@ -139,11 +174,7 @@ class NetworkPlan:
                 gs.sources_changed(rows[ch], me, t.srcs[g], int(t.kids[g]), calls[ch, g], self.forget)
         scale = gs.scale.reshape(R, -1)
         s = scale[:, t.u_scale] if sl else scale[runs[:, None], t.u_scale[None, :]]
-        n = self.n
-        r = (X.reshape(Rg * n, -1) @ CA_T).reshape(Rg, n, -1)  # every AV's estimate against every reading, once
-        r -= Yr[:, None, :]
-        r *= r
-        e2 = (r.reshape(Rg * n, -1) @ G_all).reshape(Rg, -1)  # (Rg, n·L·N)
+        e2 = residuals.e2(X, Yr)  # every AV's estimate against every reading, once
         own2 = e2[:, t.u_e2]
         s = np.where(np.isnan(s), own2, s)
         upd = own2 - s
@@ -175,10 +206,10 @@ class NetworkPlan:
         np.add.at(post, (rr, ii), np.einsum("kab,kb->ka", B, delta))
 
 
-def _gate_tests(steppers, gs, cases, sensing_cols: dict[int, int], N: int) -> _GateTests:
+def _gate_tests(steppers, gs, cases, residuals: Residuals, N: int) -> _GateTests:
     """Index arrays of every gated AV's tests, from the gate's own cached structure (``_stacked``)."""
     n = len(steppers)
-    LN = len(sensing_cols) * N
+    col_of, ncols = residuals.col_of, residuals.ncols
     gated, kids, srcs = [], [], []
     u_e2, u_scale, u_at = [], [], {}
     t_e2, t_u, t_ratio, t_pred, t_i, t_j, t_h = [], [], [], [], [], [], []
@@ -197,11 +228,11 @@ def _gate_tests(steppers, gs, cases, sensing_cols: dict[int, int], N: int) -> _G
                 if not sensed[col]:
                     continue
                 u_at[(i, l, h)] = len(u_e2)
-                u_e2.append(i * LN + sensing_cols[l] * N + h)
+                u_e2.append(i * ncols + col_of[(l, h)])
                 u_scale.append((i * n + l) * N + h)
                 for jr, j in enumerate(c.usable):
                     if judged[jr, col]:
-                        t_e2.append(j * LN + sensing_cols[l] * N + h)
+                        t_e2.append(j * ncols + col_of[(l, h)])
                         t_u.append(u_at[(i, l, h)])
                         t_ratio.append(st.gate_obj.sigmas**2 * ratio[jr, col])
                         t_pred.append(st.gate_obj.sigmas**2 * pred[jr, col])
