@@ -121,7 +121,7 @@ def main() -> int:
     p.add_argument("--runtime-runs", type=int, default=6, help="runtime runs per --jobs setting")
     p.add_argument("--runtime-steps", type=int, default=300, help="steps of each runtime run")
     args = p.parse_args()
-    cases = [("paper-fig1", 1000, 10.0), ("highway-32", 100, 120.0)]
+    cases = [("paper-fig1", 1000, 10.0, 8), ("highway-32", 100, 120.0, 3)]  # (…, seeds the loop is timed on)
     cases = [c for c in cases if args.only in (None, c[0])] if not args.runtime_only else []
     if cases:
         print(
@@ -129,12 +129,12 @@ def main() -> int:
             "| loop, all seeds (s) | loop / batched | target | load |"
         )
         print("|---|---|---|---|---|---|---|---|---|")
-    for name, count, target in cases:
+    for name, count, target, samples in cases:
         count = max(2, count // 10) if args.quick else count
         s = with_faults(load_scenario(SCENARIOS / f"{name}.toml"), ()).with_steps(args.steps)
         design = default_design(s)
         seeds = list(range(1, count + 1))
-        sample = seeds[: 3 if args.quick else 8]
+        sample = seeds[: min(3, samples) if args.quick else samples]
         per_seed = _loop(s, design, sample, args.steps)
         wall, stepping = _batched(s, design, seeds, args.steps)
         loop = per_seed * count

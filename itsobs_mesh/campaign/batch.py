@@ -27,7 +27,7 @@ from itsobs_mesh.campaign.execute import Group, RunData, evaluate_group
 from itsobs_mesh.campaign.network_plan import PLAN_CACHE, NetworkPlan, Residuals
 from itsobs_mesh.campaign.runs import RunSpec, TopologyVerdicts
 from itsobs_mesh.delivery import loss_draw
-from itsobs_mesh.estimation.gate import NeighbourGate
+from itsobs_mesh.estimation.gate import NeighbourGate, gate_threshold, learn_scale, scale_forgotten
 from itsobs_mesh.estimation.observer import Measurement, StepPlans
 from itsobs_mesh.faults import FaultState, topology_changes
 from itsobs_mesh.graph.network import Network
@@ -461,7 +461,7 @@ class _GateState:
             rk = old == k
             self.last[runs[rk][:, None], me, np.array(self.sources[k])[None, :]] = (calls[rk] - 1)[:, None]
         cols = np.array(src)
-        stale = (calls[:, None] - self.last[runs, me][:, cols]) > 1.0 / forget
+        stale = scale_forgotten(calls[:, None], self.last[runs, me][:, cols], forget)
         sc = self.scale[runs, me][:, cols]
         sc[stale] = np.nan
         self.scale[runs[:, None], me, cols[None, :]] = sc
@@ -489,11 +489,10 @@ def _gate(gate_obj, params, me, meas_of, c: _Case, X, Yr, gs: _GateState, runs, 
     r *= r
     e2 = (r.reshape(Rg * J, -1) @ G).reshape(Rg, J, -1)  # (Rg, J, S·N)
     own2 = e2[:, me_row]
-    s_all = s_all.reshape(own2.shape)
-    s_all = np.where(np.isnan(s_all), own2, s_all)
+    s_all, learnt = learn_scale(s_all.reshape(own2.shape), own2, gate_obj.forget)
     # the gate's q = e2 / threshold > 1, without the division (the threshold is ≥ 0; 0 only when nothing is predicted)
-    wild = judged[None] & (e2 > gate_obj.sigmas**2 * np.maximum(s_all[:, None, :] * ratio[None], pred[None]))
-    upd = np.where(sensed[None], s_all + gate_obj.forget * (own2 - s_all), np.nan).reshape(-1, len(src), N)
+    wild = judged[None] & (e2 > gate_threshold(s_all[:, None, :], ratio[None], pred[None], gate_obj.sigmas))
+    upd = np.where(sensed[None], learnt, np.nan).reshape(-1, len(src), N)
     if sl:
         gs.scale[:, me, src] = upd
     else:

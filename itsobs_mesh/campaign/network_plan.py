@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from itsobs_mesh.estimation.gate import gate_threshold, learn_scale
+
 
 class Residuals:
     """Every reading's ``C_l A`` with the readings' rows grouped by (sensing AV l, HDV h), so that
@@ -68,13 +70,13 @@ class _GateTests:
     u_scale: np.ndarray  # its index in the scale flattened over (n, n, N)
     t_e2: np.ndarray  # per test (i, j, l, h): e2's column of (j, l, h)
     t_u: np.ndarray  # the scale entry it is judged against
-    t_ratio: np.ndarray  # G² tr S_jlh / tr S_ilh
-    t_pred: np.ndarray  # G² tr S_jlh
+    t_ratio: np.ndarray  # tr S_jlh / tr S_ilh
+    t_pred: np.ndarray  # tr S_jlh
     t_i: np.ndarray
     t_j: np.ndarray
     t_h: np.ndarray
     c_e2: np.ndarray  # the columns of e2 some test reads
-    c_pred: np.ndarray  # the least G² tr S among their tests
+    c_floor: np.ndarray  # the least threshold floor G² tr S among their tests
 
 
 class NetworkPlan:
@@ -84,7 +86,7 @@ class NetworkPlan:
         p = steppers[0].params
         n, N, m, dim = p.n, p.N, p.m, p.dim
         self.n, self.N, self.m, self.dim = n, N, m, dim
-        self.forget = steppers[0].gate_obj.forget
+        self.forget, self.sigmas = steppers[0].gate_obj.forget, steppers[0].gate_obj.sigmas
         cases = []
         for i, st in enumerate(steppers):
             c = None
@@ -176,20 +178,18 @@ class NetworkPlan:
         s = scale[:, t.u_scale] if sl else scale[runs[:, None], t.u_scale[None, :]]
         e2 = residuals.e2(X, Yr)  # every AV's estimate against every reading, once
         own2 = e2[:, t.u_e2]
-        s = np.where(np.isnan(s), own2, s)
-        upd = own2 - s
-        upd *= self.forget
-        upd += s
+        s, upd = learn_scale(s, own2, self.forget)
         if sl:
             scale[:, t.u_scale] = upd
         else:
             scale[runs[:, None], t.u_scale[None, :]] = upd
-        # a test fails only where e2 exceeds its G² tr S_jlh (which depends on (j, l, h) alone): look there
-        suspect = (e2[:, t.c_e2] > t.c_pred).any(axis=1)
+        # a test fails only where e2 exceeds the threshold's floor G² tr S_jlh (which depends on (j, l, h)
+        # alone: a zero scale): look there
+        suspect = (e2[:, t.c_e2] > t.c_floor).any(axis=1)
         if not suspect.any():
             return None
         rs = np.flatnonzero(suspect)
-        wild = e2[rs][:, t.t_e2] > np.maximum(s[rs][:, t.t_u] * t.t_ratio, t.t_pred)  # (both carry G²)
+        wild = e2[rs][:, t.t_e2] > gate_threshold(s[rs][:, t.t_u], t.t_ratio, t.t_pred, self.sigmas)
         if not wild.any():
             return None
         rr, tt = np.nonzero(wild)
@@ -234,8 +234,8 @@ def _gate_tests(steppers, gs, cases, residuals: Residuals, N: int) -> _GateTests
                     if judged[jr, col]:
                         t_e2.append(j * ncols + col_of[(l, h)])
                         t_u.append(u_at[(i, l, h)])
-                        t_ratio.append(st.gate_obj.sigmas**2 * ratio[jr, col])
-                        t_pred.append(st.gate_obj.sigmas**2 * pred[jr, col])
+                        t_ratio.append(ratio[jr, col])
+                        t_pred.append(pred[jr, col])
                         t_i.append(i)
                         t_j.append(j)
                         t_h.append(h)
@@ -257,5 +257,5 @@ def _gate_tests(steppers, gs, cases, residuals: Residuals, N: int) -> _GateTests
         ints(t_j),
         ints(t_h),
         ints(list(least)),
-        np.array(list(least.values()), dtype=float),
+        gate_threshold(0.0, 0.0, np.array(list(least.values()), dtype=float), steppers[0].gate_obj.sigmas),
     )

@@ -56,6 +56,26 @@ GATE_FORGET = 0.02
 FALSE_ALARM_RATE = 1e-6  # stated bound per AV-step on honest runs (tested on every shipped scenario)
 
 
+# The gate's rules as array functions (they broadcast, so the batched campaign engine judges many runs at
+# once with the very same rules: campaign/batch.py, campaign/network_plan.py).
+def gate_threshold(scale, ratio, pred, sigmas: float = GATE_SIGMAS):
+    """G² · max(s_lh · tr S_jlh / tr S_ilh, tr S_jlh): a block is flagged when ‖ν_jlh‖² exceeds it."""
+    return sigmas**2 * np.maximum(scale * ratio, pred)
+
+
+def learn_scale(scale, own2, forget: float = GATE_FORGET):
+    """(the scale s_lh a step judges by, the one it leaves) after AV i's own ‖ν_h‖² ``own2``; a scale not
+    learnt yet (NaN) starts at ``own2``."""
+    s = np.where(np.isnan(scale), own2, scale)
+    return s, s + forget * (own2 - s)
+
+
+def scale_forgotten(calls, last_heard, forget: float = GATE_FORGET):
+    """A source last heard ``calls − last_heard`` judgements ago starts afresh: its scale no longer says how
+    AV i's estimate does now (memory 1/forget)."""
+    return calls - last_heard > 1.0 / forget
+
+
 @dataclass
 class NeighbourGate:
     """The gate state of one AV: its own innovation scale per sensor source and HDV, and the flag counts.
@@ -115,15 +135,15 @@ class NeighbourGate:
         r -= y_all
         e2 = (r * r) @ G  # (J, S·N): ‖y_l − C_l A x̂_j‖²_h for each source l, HDV h
         own2 = e2[me_row]
-        s_all = self._scales(tuple(l for l, _ in sources), own2)
+        s_all, learnt = learn_scale(self._scales(tuple(l for l, _ in sources)), own2, self.forget)
         with np.errstate(divide="ignore", invalid="ignore"):  # (columns nobody senses are not judged)
-            q = e2 / (self.sigmas**2 * np.maximum(s_all[None, :] * ratio, pred))  # > 1: outside the gate
+            q = e2 / gate_threshold(s_all[None, :], ratio, pred, self.sigmas)  # > 1: outside the gate
         q = np.where(judged, np.nan_to_num(q, nan=0.0), 0.0)
         peak = float(q.max())
         if peak > self.peak:
             self.peak = peak
         wild = q > 1.0
-        self._s_all = np.where(sensed, s_all + self.forget * (own2 - s_all), np.nan)
+        self._s_all = np.where(sensed, learnt, np.nan)
         out = dict(estimates)
         flagged: list[int] = []
         if not wild.any():  # the common case: nobody is flagged
@@ -147,11 +167,11 @@ class NeighbourGate:
         if me in estimates and sources:
             self._stacked(A, me, tuple(sorted(estimates)), sources)
 
-    def _scales(self, key: tuple, own2: np.ndarray) -> np.ndarray:
+    def _scales(self, key: tuple) -> np.ndarray:
         """The scales s_lh of the current sources as one vector (kept as such while the sources stay the
         same; written back per source when they change).  A new source, or one unheard for longer than
         the scale's memory (1/forget steps: a link that was down, whose scale no longer says how AV i's
-        estimate does now), starts at AV i's current innovation."""
+        estimate does now), is NaN: it starts at AV i's current innovation (``learn_scale``)."""
         self._calls += 1
         if key != self._s_key:
             if self._s_key is not None:
@@ -159,12 +179,16 @@ class NeighbourGate:
                     self.scale[l] = row
                     self._last_heard[l] = self._calls - 1
             nan = np.full(self.N, np.nan)
-            memory = 1.0 / self.forget
             self._s_key = key
             self._s_all = np.concatenate(
-                [self.scale[l] if self._calls - self._last_heard.get(l, -np.inf) <= memory else nan for l in key]
+                [
+                    nan
+                    if scale_forgotten(self._calls, self._last_heard.get(l, -np.inf), self.forget)
+                    else self.scale[l]
+                    for l in key
+                ]
             )
-        return np.where(np.isnan(self._s_all), own2, self._s_all)
+        return self._s_all
 
     def _stacked(self, A: np.ndarray, me: int, js: tuple, sources: list):
         """What only depends on who is heard and on the sensors' matrices, cached: (C_all·A_big)ᵀ (the stacked
