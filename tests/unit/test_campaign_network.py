@@ -66,7 +66,8 @@ def test_a_non_finite_estimate_keeps_its_run_off_the_network_path(load):
     deaf = [i for i in range(len(s.av_ids)) if not batch.params.hears[i, 0]]
     assert deaf  # paper Fig. 1: not every AV hears a
     batch.est[3, 0, 0] = np.inf
-    batch.step(6)
+    with np.errstate(invalid="ignore"):  # (∞ − ∞ in the broken run's own residuals)
+        batch.step(6)
     assert np.isfinite(batch.est[3, deaf]).all()
     assert np.isfinite(batch.est[np.arange(10) != 3]).all()
 
