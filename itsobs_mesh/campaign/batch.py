@@ -1,16 +1,18 @@
 """The in-process campaign engine: many runs of one scenario and design stepped at once.
 
 ``simulate_batch`` is ``sim/simulate.py``'s loop with a leading *run* axis through the world, the fault
-state, the neighbour gate and the observer step: the truth of all runs advances in one matrix product,
-each AV's posterior for every run that heard the same neighbours and used the same readings is one
-product with that case's affine map (the very ``StepPlans`` map ``simulate`` uses), and the gate judges
-all those runs in one pass (the structure and threshold of ``NeighbourGate``, its learnt scales kept per
-run). Random numbers come from each run's own streams, drawn in blocks in the order ``World`` draws
+state, the neighbour gate and the observer step: the truth of all runs advances in one matrix product;
+runs that share a configuration (who is live, who holds an estimate, whose messages arrived) step as one
+network (``network_plan.NetworkPlan``: the AVs' maps stacked, the gate's residuals computed once for all
+AVs); the others step per AV, each AV's posterior for every run in the same case one product with that
+case's affine map (the very ``StepPlans`` map ``simulate`` uses). The gate's rules are
+``estimation/gate.py``'s own array functions, its learnt scales kept per run. Random numbers come from each run's own streams, drawn in blocks in the order ``World`` draws
 them, and message loss from the same keyed hash, so each run equals ``simulate`` of its seed and
 schedule to rounding (tests/unit/test_campaign_batch.py checks 1e-9).
 
 Runs are grouped by campaign group (a fault-free twin and its faulted runs); ``run_batched`` packs
-groups of one scenario × grid point into batches of at most ``MAX_BATCH_RUNS`` runs.
+groups of one scenario × grid point into batches of at most ``MAX_BATCH_RUNS`` runs (and
+``MAX_BATCH_BYTES`` of result series).
 """
 
 from __future__ import annotations
