@@ -11,7 +11,9 @@ Message types (all frozen dataclasses):
 
 * :class:`AvMessage` — AV j's one message of step k: x̂_{j,k-1|k-1} and, if it senses, (y_{j,k}, C_j, R_j)
   (a *fresh* one — an AV restarting from its neighbours' estimates — carries no x̂_{j,k-1|k-1}).
-* :class:`SensorReading` — the world's step-k tick to AV j, with its measurement when it senses.
+* :class:`SensorReading` — the world's step-k tick to AV j, with its measurement when it senses (on a
+  moving-traffic run, a :class:`TrafficTick`: whether j is on the road, which arcs deliver to it, its
+  range readings).
 * :class:`Truth` — the world's x_k (for the recorder; AVs never subscribe to it).
 * :class:`Progress` — the world's progress report (step, live AVs, worst MSE so far).
 * :class:`Control` — a run-control or fault command on ``ctl/`` (a command name and plain arguments).
@@ -31,8 +33,9 @@ import numpy as np
 from itsobs_mesh.estimation.observer import Measurement
 
 # 2: a sensor reading names the AVs the world went on without at the step before; 3: an AV message says
-# when it carries no estimate of the step before (``AvMessage.fresh``)
-SCHEMA_VERSION = 3
+# when it carries no estimate of the step before (``AvMessage.fresh``); 4: a sensor reading of a
+# moving-traffic run carries a :class:`TrafficTick`
+SCHEMA_VERSION = 4
 MAX_PAYLOAD = 8 * 1024 * 1024  # bytes; a bigger payload is rejected before unpacking
 _F8 = np.dtype("<f8")
 _DTYPES = {"<f8": _F8}
@@ -95,6 +98,26 @@ class SensorReading:
     # lockstep: the AVs whose message of the previous step the world went on without (paused, cut off,
     # joined after that step's tick, given up on): their neighbours stop waiting for it too
     skipped: tuple[str, ...] = ()
+    traffic: "TrafficTick | None" = field(default=None, repr=False)  # moving traffic only
+
+
+@dataclass(frozen=True)
+class TrafficTick:
+    """What the world tells AV i at step k of a moving-traffic run (docs/design.md §9).
+
+    Attributes
+    ----------
+    active : i is on the road, alive and not paused: it takes step k (else it keeps its belief).
+    senders : the AVs whose message of step k reaches i (the radio's deliveries under the faults in
+        force), in scenario order; i uses exactly these and ignores every other message.
+    readings : (N, p) i's range readings of step k, NaN where it read no HDV (None when not active).
+    sigma : (N,) their standard deviations (None when not active).
+    """
+
+    active: bool
+    senders: tuple[str, ...] = ()
+    readings: np.ndarray | None = field(default=None, repr=False)
+    sigma: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -396,8 +419,13 @@ def _av_prefix() -> bytes:
 _AV_PREFIX = _av_prefix()
 
 
+def _belief_prefix() -> bytes:
+    head = msgpack.packb({"v": SCHEMA_VERSION, "t": "ci", "k": 0, **{f: None for f in sorted(_BELIEF_FIELDS - {"k"})}})
+    return head[: head.index(msgpack.packb("k")) + 2]
+
+
 def peek_av_step(payload: bytes) -> int | None:
-    """The step of an AV message laid out as ``encode_av_message`` lays it out (msgpack leaves the order
+    """The step of an AV message (or a BeliefMessage) laid out as ``encode_av_message`` lays it out (msgpack leaves the order
     of a map to its encoder: ours starts with ``v``, ``t``, ``k``), read from its first bytes; None for
     any other layout.  A look for filing the message, not a check: ``decode_av_message`` still checks
     everything, the step included.
@@ -408,8 +436,11 @@ def peek_av_step(payload: bytes) -> int | None:
     Measured with both agents in the same run (``benchmarks/bench_agent_ab.py``'s method, highway-32
     lockstep): 0.973, 0.936, 0.992, 0.954 of the CPU per step of an agent decoding in its callbacks
     (the same code on both sides: 0.96–1.02)."""
-    n = len(_AV_PREFIX)
-    if type(payload) is not bytes or not payload.startswith(_AV_PREFIX) or len(payload) < n + 5:
+    if type(payload) is not bytes:
+        return None
+    prefix = _AV_PREFIX if payload.startswith(_AV_PREFIX) else _BELIEF_PREFIX  # a moving-traffic BeliefMessage
+    n = len(prefix)
+    if not payload.startswith(prefix) or len(payload) < n + 5:
         return None
     t = payload[n]
     if t < 0x80:  # positive fixint
@@ -436,16 +467,63 @@ def encode_sensor(r: SensorReading) -> bytes:
             "dl": float(r.deadline_ms),
             "fs": int(r.fault_seq),
             "sk": list(r.skipped),
+            "tr": None if r.traffic is None else _pack_traffic(r.traffic),
         },
     )
 
 
-_SENSOR_FIELDS = frozenset({"k", "av", "n", "m", "at", "dl", "fs", "sk"})
+_SENSOR_FIELDS = frozenset({"k", "av", "n", "m", "at", "dl", "fs", "sk", "tr"})
+
+
+def _pack_traffic(t: TrafficTick) -> dict:
+    if not t.active:
+        return {"a": False, "hs": list(t.senders), "y": None, "rd": None, "sg": None}
+    y = np.asarray(t.readings, dtype=float)
+    read = np.isfinite(y).all(axis=1)
+    return {
+        "a": True,
+        "hs": list(t.senders),
+        "y": pack_array(np.where(read[:, None], y, 0.0)),  # absent readings travel as 0 with rd false
+        "rd": [bool(x) for x in read],
+        "sg": pack_array(t.sigma),
+    }
+
+
+_TRAFFIC_FIELDS = frozenset({"a", "hs", "y", "rd", "sg"})
+
+
+def _unpack_traffic(obj: Any, shape: tuple[int, int] | None) -> TrafficTick | None:
+    if obj is None:
+        return None
+    if not isinstance(obj, dict) or obj.keys() != _TRAFFIC_FIELDS:
+        raise CodecError(f"traffic: expected fields {', '.join(sorted(_TRAFFIC_FIELDS))}")
+    active, hs = obj["a"], obj["hs"]
+    if type(active) is not bool:
+        raise CodecError(f"traffic.a: expected true or false, got {active!r}")
+    if type(hs) is not list or not all(type(a) is str and a for a in hs) or len(set(hs)) != len(hs):
+        raise CodecError(f"traffic.hs: expected a list of distinct AV ids, got {hs!r}"[:200])
+    if not active:
+        if obj["y"] is not None or obj["rd"] is not None or obj["sg"] is not None or hs:
+            raise CodecError("traffic: an inactive tick carries no readings and no senders")
+        return TrafficTick(False)
+    N, p = shape if shape is not None else (None, None)
+    y = _unpack_array(obj["y"], "traffic.y", (N, p))
+    read = _bools(obj, "rd", y.shape[0])
+    sigma = _unpack_array(obj["sg"], "traffic.sg", (y.shape[0],))
+    if np.any(sigma[read] <= 0):
+        raise CodecError("traffic.sg: must be > 0 where a reading is sent")
+    return TrafficTick(True, tuple(hs), np.where(read[:, None], y, np.nan), sigma)
 
 
 def decode_sensor(
-    payload: bytes, *, av: str | None = None, dim: int | None = None, cache: MatrixCache | None = None
+    payload: bytes,
+    *,
+    av: str | None = None,
+    dim: int | None = None,
+    cache: MatrixCache | None = None,
+    traffic: tuple[int, int] | None = None,
 ) -> SensorReading:
+    """Decode and validate a tick; ``traffic`` = (N, p), the readings' shape of a moving-traffic run."""
     o = _unpack(payload, "sensor", _SENSOR_FIELDS)
     who = _str(o, "av")
     if av is not None and who != av:
@@ -468,6 +546,7 @@ def decode_sensor(
         dl,
         _int(o, "fs", -1),
         tuple(sk),
+        _unpack_traffic(o["tr"], traffic),
     )
 
 
@@ -551,6 +630,7 @@ class BeliefMessage:
 
 
 _BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at"})
+_BELIEF_PREFIX = _belief_prefix()
 
 
 def encode_belief_message(m: BeliefMessage) -> bytes:

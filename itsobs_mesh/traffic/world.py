@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from itsobs_mesh.delivery import DeliveryRule
 from itsobs_mesh.faults import FaultState
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario, ScenarioError
@@ -73,12 +74,22 @@ class TrafficWorld:
         self.events: list[tuple[int, str]] = []
         self.gone: set[str] = set()
         self.src = SumoSource(scenario, seed)
+        self.index = {a: i for i, a in enumerate(self.av_ids)}
         self.k = 0
+        self._first = 0
+        self._snap: TrafficStep | None = None
+        self._noise: np.ndarray | None = None
 
-    def step(self) -> WorldStep:
+    def step(self, faults: DeliveryRule | None = None) -> WorldStep:
+        """The next step: :meth:`advance` then :meth:`resolve` (``faults``: see there)."""
+        self.advance()
+        return self.resolve(faults)
+
+    def advance(self) -> TrafficStep:
+        """The fault-independent half of the next step: the scenario's own fault schedule, SUMO's step (its
+        road events) and the step's sensor noise.  A world process does it ahead, while the AVs work."""
         k = self.k = self.k + 1
-        sc, av_ids = self.scenario, self.av_ids
-        first = len(self.events)
+        self._first = len(self.events)
         for f in self.schedule.get(k, []):
             self.state = self.state.apply(f, self.base)
             self.events.append((k, f.describe()))
@@ -87,14 +98,27 @@ class TrafficWorld:
             self.events.append((k, f"{name} entered the road"))
         for name in snap.left:
             self.events.append((k, f"{name} left the road"))
-            if name in av_ids:
+            if name in self.av_ids:
                 self.gone.add(name)  # an AV that leaves is handled like a kill
-        state = self.state
+        self._snap, self._noise = snap, self.noise.draw()
+        return snap
+
+    def resolve(self, faults: DeliveryRule | None = None) -> WorldStep:
+        """The rest of the step :meth:`advance` began: who is active, which arcs deliver, what every AV
+        reads, trackability and κ.  ``faults``: the fault state in force at this step (a world process's
+        view of the run's faults, ``runtime/fault_view.ArcFaults``: its ``silent`` AVs are dead or
+        paused); None: the scenario's own schedule, as ``simulate`` applies it."""
+        k, snap = self.k, self._snap
+        sc, av_ids = self.scenario, self.av_ids
+        if faults is None:
+            state, silent = self.state, self.state.dead | self.state.paused
+        else:
+            state, silent = faults, faults.silent
         on_road = set(snap.av_position) - self.gone
-        alive_names = frozenset(a for a in on_road if a not in state.dead)
-        active = frozenset(a for a in alive_names if a not in state.paused)
+        # a silent (dead or paused) AV's radio and sensors are off: no arc of it delivers, it reads nothing
+        active = frozenset(a for a in on_road if a not in silent)
         active_mask = np.array([a in active for a in av_ids])
-        positions = {a: snap.av_position[a] for a in alive_names}
+        positions = {a: snap.av_position[a] for a in active}
         in_range = arcs_in_range(positions, sc.radio, self.allowed)
         existing = {a: d for a, d in in_range.items() if not state.arc_blocked(a)}
         delivered = frozenset(
@@ -104,15 +128,16 @@ class TrafficWorld:
         )
         hdv_pos = snap.hdv_position(tuple(self.pos_idx))
         reads = sensed(self.plan, positions, hdv_pos, snap.hdv_present) & active_mask[:, None]
-        Y = readings(self.plan, snap.hdv_truth, reads, self.noise.draw())
+        Y = readings(self.plan, snap.hdv_truth, reads, self._noise)
         trackable, raised, cleared = self.track.update(k, delivered, reads, active_mask, snap.hdv_present)
         self.events.extend((k, f"alarm: {a.describe()}") for a in raised)
         self.events.extend((k, f"alarm cleared: {a.av} sees {a.hdv} again") for a in cleared)
         live_existing = frozenset(a for a in existing if a[0] in active and a[1] in active)
         kappa = self.red.update(live_existing, active, reads)
         senders: dict[int, list[int]] = {i: [] for i in range(len(av_ids))}
+        index = self.index
         for u, v in delivered:
-            senders[av_ids.index(v)].append(av_ids.index(u))
+            senders[index[v]].append(index[u])
         for js in senders.values():
             js.sort()
         return WorldStep(
@@ -127,7 +152,7 @@ class TrafficWorld:
             Y,
             trackable,
             kappa,
-            tuple(e for _, e in self.events[first:]),
+            tuple(e for _, e in self.events[self._first :]),
         )
 
     def close(self) -> None:
