@@ -77,10 +77,23 @@ def scenario_of(path: str, steps: int | None = None, seed: int | None = None) ->
 
 
 def fixed_network(scenario: Scenario, command: str) -> Scenario:
-    """A moving-traffic scenario has no fixed network: of the commands, only `simulate` runs it (so far)."""
+    """A moving-traffic scenario has no fixed network: of the commands, `simulate` and `run` run it."""
     if scenario.traffic.kind != "model":
         raise CliError(
             f'{scenario.source}: traffic.kind: `{command}` needs a fixed network ([traffic] kind = "model"); '
-            "`simulate` runs moving traffic"
+            "`simulate` and `run` run moving traffic"
         )
+    return scenario
+
+
+def moving_traffic_run(scenario: Scenario, args) -> Scenario:
+    """`run` of a moving-traffic scenario: its observer needs no design and has no liar detector; SUMO
+    must be importable (checked before any process starts)."""
+    if getattr(args, "design", None):
+        raise CliError(f'{scenario.source}: --design is not supported on a [traffic] kind = "sumo" scenario')
+    if getattr(args, "isolate", False):
+        raise CliError(f'{scenario.source}: --isolate is not supported on a [traffic] kind = "sumo" scenario')
+    from itsobs_mesh.traffic.sumo import import_libsumo
+
+    import_libsumo(scenario)
     return scenario

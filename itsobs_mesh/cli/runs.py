@@ -16,7 +16,7 @@ from itsobs_mesh.cli.options import (
     add_steps_seed,
     add_zenoh,
     endpoints_of,
-    fixed_network,
+    moving_traffic_run,
     scenario_of,
 )
 from itsobs_mesh.cli.output import CliError, fmt, print_json, print_story
@@ -91,7 +91,9 @@ def _announce(info: dict) -> None:
 def run_run(args) -> int:
     from itsobs_mesh.runtime.launcher import RunError, RunOptions, launch, run_verdict
 
-    scenario = fixed_network(scenario_of(args.scenario, args.steps), "run")  # exit 2 before any process starts
+    scenario = scenario_of(args.scenario, args.steps)  # exit 2 before any process starts
+    if scenario.traffic.kind == "sumo":
+        moving_traffic_run(scenario, args)
     external = tuple(a for a in args.external.split(",") if a)
     unknown = sorted(set(external) - set(scenario.av_ids))
     if unknown:
@@ -157,6 +159,8 @@ def run_run(args) -> int:
 
 def print_run_summary(s: dict) -> None:
     """The text report of a run: throughput, per-AV MSE and counters, then its phases and alarms."""
+    if s.get("traffic") == "sumo":
+        return print_traffic_run_summary(s)
     print(
         f"{s['scenario']}: {s['steps']} {s['mode']} steps in {fmt(s['wall_s'], 3)} s "
         f"({fmt(s['steps_per_s'], 3)} steps/s), run id {s['run_id']}"
@@ -179,6 +183,36 @@ def print_run_summary(s: dict) -> None:
         print(f"  isolated: {r['isolated']} by {r['av']} from step {r['step']}")
     for r in s.get("suspected", []):
         print(f"  suspected (still used): {r['suspected']} by {r['av']} from step {r['step']}")
+
+
+def print_traffic_run_summary(s: dict) -> None:
+    """The text report of a moving-traffic run: throughput, the score as `simulate` prints it, per-AV RMSE
+    and counters, the world's clock, the events."""
+    from itsobs_mesh.traffic.simulate import report_lines
+
+    print(
+        f"{s['scenario']} (SUMO): {s['steps']} {s['mode']} steps in {fmt(s['wall_s'], 3)} s "
+        f"({fmt(s['steps_per_s'], 3)} steps/s), run id {s['run_id']}"
+    )
+    print(
+        f"  messages per step {fmt(s['messages_per_step'], 3)} (n = {s['n_avs']}), deliveries per step "
+        f"{fmt(s['deliveries_per_step'], 3)}"
+    )
+    if s["mode"] == "realtime":
+        print(f"  world: {s['world_overruns']} late ticks (> dt/2), fan-out max {fmt(s['world_fanout_max_ms'], 3)} ms")
+    for line in report_lines(s)[1:]:
+        print(line)
+    print(f"  {'AV':8s} {'<1 m':>8s} {'<0.5 m':>8s} {'RMSE':>10s} {'misses':>7s} {'decode err':>10s}")
+    for av, row in s["per_av"].items():
+        cov = row.get("coverage") or {}
+        pct = ["—" if cov.get(k) is None else f"{100 * cov[k]:.1f} %" for k in ("1m", "0.5m")]
+        rmse = "—" if row.get("rmse_position") is None else f"{row['rmse_position']:.3f} m"
+        misses = "—" if row.get("deadline_misses") is None else str(row["deadline_misses"])
+        errors = "—" if row.get("decode_errors") is None else str(row["decode_errors"])
+        print(f"  {av:8s} {pct[0]:>8s} {pct[1]:>8s} {rmse:>10s} {misses:>7s} {errors:>10s}")
+    faults = [e for e in s.get("events", []) if "the road" not in e["event"] and not e["event"].startswith("alarm")]
+    for e in faults:
+        print(f"  step {e['step']}: {e['event']}")
 
 
 # ---------------------------------------------------------------------- agent

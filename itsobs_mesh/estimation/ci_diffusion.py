@@ -28,11 +28,12 @@ off is no estimate; the readings that would correct it stopped long ago).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from itsobs_mesh.model.motion import MotionModel
+if TYPE_CHECKING:  # the agent of a traffic run imports this module and never scipy (model/motion.py does)
+    from itsobs_mesh.model.motion import MotionModel
 
 INITIAL_SIGMA_V = 40.0  # m/s: initial belief on each velocity component (zero mean)
 INITIAL_SIGMA_A = 5.0  # m/s²: ... and on each acceleration component

@@ -54,8 +54,9 @@ from pathlib import Path
 
 import numpy as np
 
+from itsobs_mesh.graph.network import Network
 from itsobs_mesh.runtime import codec
-from itsobs_mesh.runtime.agent import AgentSetup, load_params, setup_logging
+from itsobs_mesh.runtime.agent import AgentSetup, TrafficSetup, load_params, setup_logging
 from itsobs_mesh.runtime.fault_coordinator import FaultCoordinator, ProcessOps, signal_child
 from itsobs_mesh.runtime.fault_wire import FaultRequestError
 from itsobs_mesh.runtime.keys import Keys, new_run_id
@@ -350,6 +351,12 @@ class _Run:
         self.on_started = on_started
         self.on_ready = on_ready
         self.scn = load_scenario(spec.scenario)
+        self.traffic = self.scn.traffic.kind == "sumo"
+        if self.traffic and (spec.design is not None or spec.isolate):
+            raise ValueError(
+                f"{spec.scenario}: traffic.kind: a moving-traffic run takes neither --design nor --isolate "
+                "(its observer is the CI-diffusion filter, docs/design.md §9)"
+            )
         self.steps = self.scn.steps if spec.steps is None else spec.steps
         self.run_id = spec.run_id or new_run_id(self.scn.name)
         self.keys = Keys(self.run_id)
@@ -408,6 +415,12 @@ class _Run:
         clean_stale_workdirs()
         self.workdir = make_workdir(self.run_id)
         self.setup_file = self.workdir / SETUP_FILE
+        self.result_file = self.workdir / "world.json"
+        if self.traffic:  # moving traffic: the CI-diffusion observer needs no design (docs/design.md §9)
+            self.params = None
+            with open(self.setup_file, "wb") as f:
+                pickle.dump(TrafficSetup.from_scenario(scn), f)
+            return
         if design is None or hasattr(design, "params"):
             self.params = (
                 design.params(scn, liars=self.spec.isolate)
@@ -418,7 +431,6 @@ class _Run:
             self.params = load_params(scn, design_file=design, liars=self.spec.isolate)
         with open(self.setup_file, "wb") as f:
             pickle.dump(replace(AgentSetup.from_scenario(scn, self.params), isolate=self.spec.isolate), f)
-        self.result_file = self.workdir / "world.json"
 
     def _plan_network(self) -> None:
         """Ports, the children's common arguments, the launcher's config and where others reach the run."""
@@ -481,8 +493,14 @@ class _Run:
             respawn=self._respawn,
         )
         coord = FaultCoordinator(self.scn, keys, session, self.live, ops, self.spec.mode)
-        coord.certify = lambda net: topology_certificate(self.scn, self.params, net)
-        coord.certificate = self.params.certificate
+        if self.traffic:  # the radio makes the links and the world tracks who sees whom (TrafficWorld)
+            coord.base = Network(
+                self.scn.av_ids, frozenset((u, v) for u in self.scn.av_ids for v in self.scn.av_ids if u != v)
+            )
+            coord.tracker = _NoAlarms()
+        else:
+            coord.certify = lambda net: topology_certificate(self.scn, self.params, net)
+            coord.certificate = self.params.certificate
         self.coord = coord
         self.token = session.liveliness().declare_token(keys.alive("launcher", self.launcher_id))
 
@@ -672,7 +690,12 @@ class _Run:
             raise RunError(f"run {run_id}: the world exited with {world.poll()}:\n{world.tail()}")
         # the world's result first: whatever a recorder does from here on, it is kept
         result = _assemble(self.result_file, statuses, self.scn, self.params, self.spawned, self.spec.external)
-        result.summary.update(coord.summary(result.mse, self.scn.av_ids, result.summary["steps"]))
+        faults = coord.summary(result.mse, self.scn.av_ids, result.summary["steps"])
+        if self.traffic:  # as simulate's: the world's alarms (blind AVs), its events and the faults, no phases
+            s = result.summary
+            faults["phases"], faults["alarms"] = [], s.pop("traffic_alarms")
+            faults["events"] = sorted(s.pop("traffic_events") + faults["events"], key=lambda e: e["step"])
+        result.summary.update(faults)
         for c, e in self.extra_child:
             if e.records:
                 self._finish_recorder(c, e)
@@ -744,6 +767,18 @@ class _Run:
                     print(f"itsobs-mesh run: logs of run {self.run_id} kept in {self.workdir}", file=sys.stderr)
 
 
+class _NoAlarms:
+    """The coordinator's alarm tracker on a moving-traffic run: none (the world raises them, per step)."""
+
+    alarms: list = []
+
+    def open(self) -> list:
+        return []
+
+    def update(self, step: int, network) -> tuple[list, list]:
+        return [], []
+
+
 def _raise_if_crashed(children: _Children, skip: Sequence[_Child] = ()) -> None:
     for c in children.crashed():
         if c in skip:
@@ -769,15 +804,16 @@ def _assemble(result_file: Path, statuses: dict, scn: Scenario, params, spawned,
         row["miss_steps"] = [st.get("miss_first"), st.get("miss_last")] if st.get("miss_first") is not None else None
         if st.get("received") is not None:
             delivered += st["received"]
-    arcs = int(params.hears.sum() - params.n)
+    n = len(scn.av_ids)
     summary.update(
         {
             "agents_reporting": sorted(statuses),
             "deliveries_per_step": delivered / steps,
-            "arcs": arcs,
-            "n_avs": params.n,
+            # moving traffic: the arcs the radio can make (every ordered pair of AVs)
+            "arcs": n * (n - 1) if params is None else int(params.hears.sum() - params.n),
+            "n_avs": n,
             "external": list(external),
-            "spectral_radius": params.certificate,
+            "spectral_radius": None if params is None else params.certificate,
             # as simulate's: {av: {neighbour: steps its estimate was (partly) not used}} (gate.py)
             "gate_flags": {av: st["gate_flags"] for av, st in sorted(statuses.items()) if st.get("gate_flags")},
             # as simulate's: who isolated (suspected) whom from which step (estimation/liars.py)

@@ -94,11 +94,9 @@ class WorldProcess:
         if self.steps < 1:
             raise ValueError(f"--steps {self.steps}: expected at least 1")
         self.seed = scenario.seed if seed is None else seed
-        self.world = World(scenario, self.seed)
         self.ids = scenario.av_ids
         self.idx = {a: i for i, a in enumerate(self.ids)}
         self.n = len(self.ids)
-        self.dim = self.world.x.size
         self.wait_start = wait_start
         self.launcher = launcher
         self.stall_timeout = stall_timeout
@@ -109,10 +107,7 @@ class WorldProcess:
         self.cond = threading.Condition()
         self.latest = {a: 0 for a in self.ids}  # highest step whose message each AV has published
         self.per_step_msgs = np.zeros(self.steps + 2, dtype=int)  # AV messages seen per step
-        self.est = np.full((self.steps + 1, self.n, self.dim), np.nan)
-        self.est[0] = 0.0  # every AV starts from x̂_0 = 0, as in simulate
-        self.truth = np.zeros((self.steps + 1, self.dim))
-        self.truth[0] = self.world.x
+        self._init_world()
         self.finals: set[str] = set()
         # a final is taken only once the last tick is going out, and only the first one of an AV: in the
         # plain layout anyone can put on av/<id>/final, so two different finals of one AV mean one is
@@ -134,6 +129,15 @@ class WorldProcess:
         self.appeared_step: dict[str, int] = {}  # the world's step when each AV's token last appeared
         self._awaited: set[str] | None = None  # lockstep: whom the barrier of step self.k waits for (under cond)
         self.session = None
+
+    def _init_world(self) -> None:
+        """The world it steps and the score's arrays (moving traffic has its own: ``traffic_world_node.py``)."""
+        self.world = World(self.scenario, self.seed)
+        self.dim = self.world.x.size
+        self.est = np.full((self.steps + 1, self.n, self.dim), np.nan)
+        self.est[0] = 0.0  # every AV starts from x̂_0 = 0, as in simulate
+        self.truth = np.zeros((self.steps + 1, self.dim))
+        self.truth[0] = self.world.x
 
     # ----------------------------------------------------------------- callbacks
     def _record(self, key: str, leaf: str, payload: bytes) -> None:
@@ -359,6 +363,9 @@ class WorldProcess:
             for s in subs:
                 s.undeclare()
 
+    def close(self) -> None:
+        """Release what the world holds (SUMO, on a moving-traffic run)."""
+
     def _report(self, pub) -> None:
         while not self.stop.wait(PROGRESS_PERIOD_S):
             try:
@@ -549,6 +556,15 @@ def write_result(wp: WorldProcess, path: str | Path) -> None:
     np.savez(npz, mse=wp.mse_series(), estimates=wp.est, truth=wp.truth, av_ids=np.array(wp.ids))
 
 
+def world_process(scenario: Scenario, keys: Keys, *args) -> WorldProcess:
+    """The world process of ``scenario``: a moving-traffic one (``traffic_world_node.py``) or the model's."""
+    if scenario.traffic.kind == "sumo":
+        from itsobs_mesh.runtime.traffic_world_node import TrafficWorldProcess
+
+        return TrafficWorldProcess(scenario, keys, *args)
+    return WorldProcess(scenario, keys, *args)
+
+
 @dataclass(frozen=True)
 class WorldOptions:
     """What ``itsobs-mesh world`` (the launcher's world child) is asked to do; see :class:`WorldProcess`."""
@@ -577,7 +593,7 @@ def run_world(options: WorldOptions) -> int:
     zenoh.init_log_from_env_or("warn")
     try:
         scenario = load_scenario(o.scenario)
-        wp = WorldProcess(
+        wp = world_process(
             scenario,
             Keys(o.run or scenario.name),
             o.mode,
@@ -605,6 +621,7 @@ def run_world(options: WorldOptions) -> int:
         rc = wp.run(session)
     finally:
         session.close()
+    wp.close()
     if o.result:
         write_result(wp, o.result)
     if wp.exit_reason and not wp.done:

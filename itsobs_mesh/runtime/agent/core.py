@@ -72,14 +72,14 @@ class FaultView(Protocol):
 class Publish:
     """Put this AV's message of a step on its ``av/<me>/msg`` key."""
 
-    message: codec.AvMessage
+    message: codec.AvMessage | codec.BeliefMessage  # a BeliefMessage on a moving-traffic run
 
 
 @dataclass(frozen=True)
 class PublishFinal:
     """Put this AV's final posterior on ``av/<me>/final`` (reliably)."""
 
-    message: codec.AvMessage
+    message: codec.AvMessage | codec.BeliefMessage  # a BeliefMessage on a moving-traffic run
 
 
 @dataclass(frozen=True)
@@ -131,6 +131,7 @@ class Counters:
     work_s: float = 0.0  # time spent publishing and computing (measured by the node)
     rejoins: int = 0  # times the AV was cut off for > REJOIN_GAP ticks and restarted from its neighbours
     fault_lag: int = 0  # ticks that named a fault which had not arrived within FAULT_WAIT_S
+    unused: int = 0  # moving traffic: messages of a finished step that its tick did not name (out of range)
     miss_first: int | None = None  # the first and last step with a deadline miss
     miss_last: int | None = None
 
@@ -235,24 +236,17 @@ class AgentCore:
         self.me = check_id(me)
         if me not in setup.av_ids:
             raise ValueError(f"--id {me!r}: not an AV of scenario {setup.name!r} (AVs: {', '.join(setup.av_ids)})")
-        params = setup.params
-        self.params = params
         self.ids = setup.av_ids
         self.i = self.ids.index(me)
         self._index = {a: j for j, a in enumerate(self.ids)}
-        self.in_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[self.i, j])
-        self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
-        self._sender_of = {keys.msg(j): j for j in self.in_nbrs}
-        self.dim = params.dim
         self.deadline_ms_nominal = setup.dt * 1000.0
-        self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", False))
-        self.inbox = Inbox(me, self.dim)
+        self._init_observer(setup)
+        self._sender_of = {keys.msg(j): j for j in self.in_nbrs}
         self.counters = Counters()
         self.isolations: list[tuple[int, str]] = []  # (step, neighbour this AV isolated from then on)
         self.suspicions: list[tuple[int, str]] = []  # (step, neighbour past the threshold, not isolable)
         # protocol state
         self.k = 0  # last completed step
-        self.est = np.zeros(self.dim) if setup.initial is None else setup.initial.copy()  # x̂_{me,k|k}
         self.phase = Phase.TICK
         self.mode = "waiting"
         self.steps_total: int | None = None
@@ -271,6 +265,18 @@ class AgentCore:
         self._join_deadline = now + config.join_timeout
         self._idle_since = now
         self._logs: list[Log] = []  # logged by events, returned by the next poll
+
+    def _init_observer(self, setup: AgentSetup) -> None:
+        """The observer's part: parameters, neighbours, the step, the inbox, the estimate x̂_{me,0|0}
+        (moving traffic has its own: ``agent/traffic.py``)."""
+        params = self.params = setup.params
+        me = self.me
+        self.in_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[self.i, j])
+        self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
+        self.dim = params.dim
+        self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", False))
+        self.inbox = Inbox(me, self.dim)
+        self.est = np.zeros(self.dim) if setup.initial is None else setup.initial.copy()  # x̂_{me,k|k}
 
     # ------------------------------------------------------------------ events
     def on_tick(self, key: str, payload: bytes, now: float) -> None:
@@ -506,9 +512,13 @@ class AgentCore:
         t_tick = self._step.t_tick
         return [
             j
-            for j in self.in_nbrs
+            for j in self._candidates()
             if j not in got and j in present and j not in silent and appeared.get(j, 0.0) <= t_tick and j not in skipped
         ]
+
+    def _candidates(self) -> tuple[str, ...]:
+        """The in-neighbours a step may wait for (moving traffic: those the tick says deliver)."""
+        return self.in_nbrs
 
     def _finish_step(self, now: float, out: list[Action]) -> None:
         st = self._step
@@ -667,11 +677,16 @@ class AgentCore:
             "world_seen": self.presence.has("world", "world"),
             "present_nbrs": sorted(self.presence.avs() & nbrs),
             "fault_seq": self.timeline.seq,
-            "certificate": self.params.certificate,
-            "gate_flags": {self.ids[j]: n for j, n in self.avstep.gate_flags.items()},
+            **self._observer_status(),
             "isolated": [{"step": k, "isolated": j} for k, j in self.isolations],
             "suspected": [{"step": k, "isolated": j} for k, j in self.suspicions],
             **asdict(self.counters),
+        }
+
+    def _observer_status(self) -> dict:
+        return {
+            "certificate": self.params.certificate,
+            "gate_flags": {self.ids[j]: n for j, n in self.avstep.gate_flags.items()},
         }
 
     # ------------------------------------------------------------------ before the clock starts

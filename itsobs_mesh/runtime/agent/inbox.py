@@ -20,7 +20,9 @@ Rules (docs/design.md §5):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from itsobs_mesh.runtime import codec
 
@@ -46,10 +48,13 @@ class Inbox:
     """One AV's ticks and neighbours' messages by step.
 
     ``me``, ``dim``: the AV and its state size; the matrix caches are the decoders' (seeded before the
-    run by ``AgentCore.prepare``)."""
+    run by ``AgentCore.prepare``).  A moving-traffic run's inbox has ``traffic`` = (N, p), its ticks'
+    readings shape, and ``decode`` (payload, sender) -> message for its neighbours' BeliefMessages."""
 
     me: str
-    dim: int
+    dim: int | None
+    traffic: tuple[int, int] | None = None
+    decode: Callable[[bytes, str], Any] | None = field(default=None, repr=False)
     own_matrices: codec.MatrixCache = field(default_factory=codec.MatrixCache, repr=False)
     matrices: codec.MatrixCache = field(default_factory=codec.MatrixCache, repr=False)
     ticks: dict[int, codec.SensorReading] = field(default_factory=dict)
@@ -62,9 +67,11 @@ class Inbox:
         """Decode and file a tick; ``done`` is the AV's last completed step.  Returns (the reading, "") or
         (None, why it was dropped)."""
         try:
-            r = codec.decode_sensor(payload, av=self.me, dim=self.dim, cache=self.own_matrices)
+            r = codec.decode_sensor(payload, av=self.me, dim=self.dim, cache=self.own_matrices, traffic=self.traffic)
         except codec.CodecError as exc:
             return None, str(exc)
+        if (r.traffic is None) != (self.traffic is None):
+            return None, "a moving-traffic tick on a fixed-network run, or the other way round"
         if r.step <= done or r.step in self.ticks:
             return None, f"stale or duplicate sensor step {r.step} (finished {done})"
         self.ticks[r.step] = r
@@ -112,7 +119,7 @@ class Inbox:
         m = None
         if step is None:  # not laid out as our encoder does: decode it here, to name what is wrong
             try:
-                m = codec.decode_av_message(payload, sender=sender, dim=self.dim, cache=self.matrices)
+                m = self._decode(payload, sender)
             except codec.CodecError as exc:
                 return Filed(error=str(exc))
             step = m.step
@@ -128,7 +135,7 @@ class Inbox:
             return Filed(error=f"duplicate message for step {step}")
         if m is None:
             try:
-                m = codec.decode_av_message(payload, sender=sender, dim=self.dim, cache=self.matrices)
+                m = self._decode(payload, sender)
             except codec.CodecError as exc:
                 return Filed(error=str(exc))
             if m.step != step:
@@ -141,6 +148,11 @@ class Inbox:
             for s in far[:-PROVISIONAL_STEPS]:
                 del self.msgs[s]
         return KEPT
+
+    def _decode(self, payload: bytes, sender: str):
+        if self.decode is not None:
+            return self.decode(payload, sender)
+        return codec.decode_av_message(payload, sender=sender, dim=self.dim, cache=self.matrices)
 
     def heard(self, step: int, now: float) -> tuple[dict[str, codec.AvMessage], float | None]:
         """The messages of ``step`` usable at ``now``, and when the next one held becomes usable (or None)."""

@@ -15,6 +15,7 @@ order: whoever sees the token also sees the subscriptions).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -26,6 +27,7 @@ from collections.abc import Callable
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent.core import AgentCore, CoreConfig, Log, Publish, PublishFinal
 from itsobs_mesh.runtime.agent.setup import AgentOptions, AgentSetup, load_params, load_setup
+from itsobs_mesh.runtime.agent.traffic import TrafficAgentCore, TrafficSetup
 from itsobs_mesh.runtime.fault_view import FaultTimeline
 from itsobs_mesh.runtime.keys import Keys
 from itsobs_mesh.runtime.process import install_signal_handlers, quiet_gc, setup_logging
@@ -41,9 +43,11 @@ from itsobs_mesh.runtime.session import (
 log = logging.getLogger("itsobs_mesh.agent")
 
 
-def _sent_now(m: codec.AvMessage) -> codec.AvMessage:
-    """The message stamped with this host's wall clock (for latency statistics only)."""
-    return codec.AvMessage(m.step, m.sender, m.estimate, m.measurement, time.time(), m.fresh)
+def _encoded(m: codec.AvMessage | codec.BeliefMessage) -> bytes:
+    """The message stamped with this host's wall clock (for latency statistics only), encoded."""
+    if type(m) is codec.BeliefMessage:
+        return codec.encode_belief_message(dataclasses.replace(m, sent_at=time.time()))
+    return codec.encode_av_message(codec.AvMessage(m.step, m.sender, m.estimate, m.measurement, time.time(), m.fresh))
 
 
 class AgentNode:
@@ -112,9 +116,9 @@ class AgentNode:
     def _perform(self, actions, pub) -> None:
         for a in actions:
             if type(a) is Publish:
-                pub.put(codec.encode_av_message(_sent_now(a.message)))
+                pub.put(_encoded(a.message))
             elif type(a) is PublishFinal:
-                put_reliably(self.session, self.keys.final(self.core.me), codec.encode_av_message(_sent_now(a.message)))
+                put_reliably(self.session, self.keys.final(self.core.me), _encoded(a.message))
             elif type(a) is Log:
                 log.log(a.level, "%s", a.text)
 
@@ -209,7 +213,10 @@ def run_agent(
             from itsobs_mesh.scenario import load_scenario
 
             scenario = load_scenario(options.scenario)
-            setup = AgentSetup.from_scenario(scenario, load_params(scenario, options.design))
+            if scenario.traffic.kind == "sumo":
+                setup = TrafficSetup.from_scenario(scenario)
+            else:
+                setup = AgentSetup.from_scenario(scenario, load_params(scenario, options.design))
         keys = Keys(options.run or setup.name)
         config = CoreConfig(
             stall_timeout=options.stall_timeout,
@@ -219,7 +226,8 @@ def run_agent(
             rejoin=options.rejoin,
             tamper=options.tamper,
         )
-        core = AgentCore(setup, options.av_id, keys, FaultTimeline(), config, time.monotonic())
+        machine = TrafficAgentCore if isinstance(setup, TrafficSetup) else AgentCore
+        core = machine(setup, options.av_id, keys, FaultTimeline(), config, time.monotonic())
         conf = make_config(options.listen, options.connect, options.zenoh_config)
     except (ValueError, OSError) as exc:
         print(f"itsobs-mesh {prog}: error: {exc}", file=sys.stderr)

@@ -68,11 +68,14 @@ class AgentSetup:
 AgentSetup.__module__ = "itsobs_mesh.runtime.agent"
 
 
-def load_setup(path: str | Path) -> AgentSetup:
-    """The setup the launcher wrote (``--setup FILE``)."""
+def load_setup(path: str | Path):
+    """The setup the launcher wrote (``--setup FILE``): an :class:`AgentSetup`, or a moving-traffic run's
+    ``agent.traffic.TrafficSetup``."""
+    from itsobs_mesh.runtime.agent.traffic import TrafficSetup
+
     with open(path, "rb") as f:
         setup = pickle.load(f)  # written by our own launcher into a 0700 temp dir
-    if not isinstance(setup, AgentSetup):
+    if not isinstance(setup, (AgentSetup, TrafficSetup)):
         raise ValueError(f"{path}: not an agent setup written by the launcher")
     return setup
 

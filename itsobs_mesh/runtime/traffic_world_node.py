@@ -1,0 +1,218 @@
+"""The world process of a moving-traffic run: SUMO, the radio and the range sensors over Zenoh.
+
+:class:`TrafficWorldProcess` is :class:`~itsobs_mesh.runtime.world_node.WorldProcess` (the same clock,
+barrier, fault schedule, progress and status) stepping :class:`itsobs_mesh.traffic.world.TrafficWorld`,
+the world ``simulate`` steps (docs/design.md §9).  Per step k it advances SUMO ahead, while the AVs
+work on k−1; at the tick it resolves the step under the run's fault state in force at k (the
+coordinator's, scheduled and live faults alike) and sends each AV a :class:`codec.TrafficTick`: whether
+it is on the road, the senders whose message of k reaches it, and its range readings.  An AV that left
+the road is never active again (a kill); an HDV that left is no longer scored.
+
+Score: every AV's :class:`codec.BeliefMessage` of step k carries its posterior of k−1; the world scores
+it against the truth of k−1 when the AV took step k−1 (and the finals, the last step), into the
+arrays ``traffic/simulate.Score`` summarises for ``simulate`` — one implementation of the score.  The
+posterior of an AV's last step before a pause or kill never reaches the world (its next message is
+the one that would carry it): that (AV, step) is left unscored.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from itsobs_mesh.estimation.ci_diffusion import Belief
+from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime.agent.traffic import TrafficSetup
+from itsobs_mesh.runtime.fault_view import ArcFaults
+from itsobs_mesh.runtime.world_node import WorldProcess
+from itsobs_mesh.traffic.simulate import Score
+from itsobs_mesh.traffic.world import TrafficWorld, WorldStep
+
+log = logging.getLogger("itsobs_mesh.world")
+
+
+class TrafficWorldProcess(WorldProcess):
+    """The world process of a ``[traffic] kind = "sumo"`` scenario (see the module docstring)."""
+
+    def _init_world(self) -> None:
+        sc, steps, n = self.scenario, self.steps, self.n
+        self.shape = TrafficSetup.from_scenario(sc).shape  # (N, m, p)
+        N, m, _ = self.shape
+        self.tw = TrafficWorld(sc, self.seed)
+        self.tw.schedule = {}  # its faults come from the run's fault state (resolve's argument)
+        self.pos_idx = list(self.tw.pos_idx)
+        self.dim = N * m
+        self.err = np.full((steps + 1, n, N), np.nan)  # traffic/simulate.Score's convention
+        self.est = np.full((steps + 1, n, N, len(self.pos_idx)), np.nan)  # every scored position estimate
+        self.truth = np.full((steps + 1, N, m), np.nan)
+        self.active = np.zeros((steps + 2, n), dtype=bool)
+        self.present = np.zeros((steps + 1, N), dtype=bool)
+        self.trackable = np.zeros((steps + 1, n, N), dtype=bool)
+        self.nees_sum, self.nees_count = 0.0, 0
+        self.last_step: WorldStep | None = None
+
+    def close(self) -> None:
+        self.tw.close()
+
+    # ----------------------------------------------------------------- the AVs' messages: the score
+    def _record(self, key: str, leaf: str, payload: bytes) -> None:
+        av = self.keys.av_of(key, leaf)
+        if av not in self.idx:
+            self._bad(key, "not the key of a scenario AV")
+            return
+        N, m, p = self.shape
+        try:
+            b = codec.decode_belief_message(payload, sender=av, hdvs=N, m=m, p=p)
+        except codec.CodecError as exc:
+            self._bad(key, str(exc))
+            return
+        s = b.step
+        if not 1 <= s <= self.steps + 1 or (leaf == "final") != (s == self.steps + 1):
+            self._bad(key, f"step {s} out of range for a {leaf} message of a {self.steps}-step run")
+            return
+        i = self.idx[av]
+        if leaf == "final":
+            with self.cond:
+                if not self.finals_open:
+                    reason = "a final before the run's last tick"
+                elif av in self.finals:
+                    return  # a final is scored once
+                else:
+                    self.finals.add(av)
+                    self.cond.notify_all()
+                    reason = ""
+            if reason:
+                self._bad(key, reason)
+                return
+        self._score(i, s - 1, b)
+        if leaf == "final":
+            return
+        with self.cond:
+            self.per_step_msgs[s] += 1
+            self.latest[av] = max(self.latest[av], s)
+            awaited = self._awaited
+            if s == self.k and awaited is not None and av in awaited:
+                awaited.discard(av)
+                if not awaited:
+                    self.cond.notify_all()
+
+    def _score(self, i: int, k: int, b: codec.BeliefMessage) -> None:
+        """AV i's posterior of step k, if it took step k: position errors, estimates and NEES (simulate's
+        ``traffic/simulate._score``)."""
+        if k < 1 or not self.active[k, i] or np.isfinite(self.err[k, i]).any() or np.isinf(self.err[k, i]).any():
+            return
+        belief = Belief(b.info, b.vec, b.known)
+        truth, row = self.truth[k], self.present[k]
+        pos = self.pos_idx
+        d = belief.mean[:, pos] - truth[:, pos]
+        e = np.where(belief.known, np.sqrt((d**2).sum(axis=1)), np.inf)
+        ok = row & belief.known
+        nees = 0.0
+        if ok.any():
+            full = belief.mean[ok] - truth[ok]
+            nees = float((np.einsum("ha,hab,hb->h", full, belief.info[ok], full) / full.shape[1]).sum())
+        with self.cond:
+            self.err[k, i] = np.where(row, e, np.nan)
+            self.est[k, i] = np.where(row[:, None], belief.mean[:, pos], np.nan)
+            self.nees_sum += nees
+            self.nees_count += int(ok.sum())
+
+    # ----------------------------------------------------------------- the clock
+    def _prepare_step(self):
+        """SUMO's step k (and its sensor noise) ahead of its tick; the rest waits for k's fault state."""
+        snap = self.tw.advance()
+        return snap.k, snap
+
+    def _publish(self, prepared, sensor_pubs, truth_pub) -> None:
+        k, _snap = prepared
+        timeline = self.faults.timeline
+        faults = timeline.state_at(k) if timeline.seq >= 0 else ArcFaults()
+        w = self.tw.resolve(faults)
+        self.last_step = w
+        self.truth[k] = w.snap.hdv_truth
+        self.present[k] = w.snap.hdv_present
+        self.trackable[k] = w.trackable
+        self.active[k] = w.active_mask
+        ids, now, seq, sigma = self.ids, time.time(), timeline.seq, self.tw.sigma
+        skipped = self._skipped(k)
+        sensors = {}
+        for i, a in enumerate(ids):
+            if w.active_mask[i]:
+                tick = codec.TrafficTick(True, tuple(ids[j] for j in w.senders[i]), w.readings[i], sigma[i])
+            else:
+                tick = codec.TrafficTick(False)
+            r = codec.SensorReading(k, a, self.steps, None, now, self.deadline_ms, seq, skipped, tick)
+            sensors[a] = codec.encode_sensor(r)
+        if k == self.steps:
+            with self.cond:
+                self.finals_open = True  # before the fan-out: an AV's final can only follow its last tick
+        t0 = time.monotonic()
+        for a, pub in sensor_pubs.items():
+            pub.put(sensors[a])
+        took = time.monotonic() - t0
+        self.fanout_max_s = max(self.fanout_max_s, took)
+        if self.mode == "realtime" and took > 0.25 * self.scenario.dt and len(self.fanout_slow) < 1000:
+            self.fanout_slow.append(k)
+        with self.cond:
+            self.k = k
+
+    def _waiting(self, k: int) -> list[str]:
+        """The lockstep barrier waits only for the AVs that take step k."""
+        active = self.active[k]
+        return [a for a in super()._waiting(k) if active[self.idx[a]]]
+
+    def _collect_finals(self, timeout: float = 5.0) -> None:
+        """After the last step, every AV that took it sends its final (an idle one's is not waited for)."""
+        if self.mode == "realtime":
+            self.stop.wait(self.scenario.dt)
+        deadline = time.monotonic() + timeout
+        last = self.active[self.steps]
+        with self.cond:
+            while True:
+                present = self.live.present("av")
+                missing = [a for i, a in enumerate(self.ids) if last[i] and a in present and a not in self.finals]
+                left = deadline - time.monotonic()
+                if not missing or left <= 0 or self.exit_reason:
+                    return
+                self.cond.wait(min(left, 0.1))
+
+    # ----------------------------------------------------------------- reports
+    def mse_series(self) -> np.ndarray:
+        """Per (step, AV): the mean squared position error over the HDVs it holds an estimate of."""
+        with np.errstate(invalid="ignore"):
+            e = np.where(np.isfinite(self.err), self.err**2, np.nan)
+            out = np.full(self.err.shape[:2], np.nan)
+            has = np.isfinite(e).any(axis=2)
+            out[has] = np.nanmean(e[has], axis=1)
+        return out
+
+    def worst_mse(self) -> float:
+        with self.cond:
+            s = max(min(self.k, max(self.latest.values()) - 1), 0) if not self.done else self.steps
+            e = self.err[s]
+        finite = e[np.isfinite(e)]
+        return float((finite**2).max()) if finite.size else float("nan")
+
+    def result(self) -> dict:
+        out = super().result()
+        sc = self.scenario
+        score = Score(self.err, self.nees_sum, self.nees_count)
+        summary = score.summary(self.trackable, sc.av_ids, sc.hdv_ids)
+        per_av = out["per_av"]
+        for av, row in summary.pop("per_av").items():
+            per_av[av].update(row)
+        tw = self.tw
+        out.update(
+            {
+                "traffic": "sumo",
+                "observer": "ci-diffusion",
+                **summary,
+                "trackability": tw.track.summary(sc.dt),
+                "redundancy": tw.red.summary(),
+                "traffic_events": [{"step": k, "event": e} for k, e in tw.events],
+                "traffic_alarms": [a.to_json() for a in tw.track.alarms],
+            }
+        )
+        return out
