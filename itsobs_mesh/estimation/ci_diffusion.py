@@ -111,6 +111,9 @@ class Belief:
 def fuse(own: Belief, heard: Sequence[Belief]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step 1: fast covariance intersection of the beliefs that know each HDV (own if none does).
 
+    Of each belief it reads ``info``, ``vec``, ``known`` and ``trace`` only (a decoded wire message of a
+    neighbour, ``codec.BeliefMessage``, carries exactly these).
+
     Returns the fused (Ω̄, q̄) and which HDVs some source knows."""
     sources = [own, *heard]
     info = np.stack([b.info for b in sources])  # (s, N, m, m)

@@ -616,7 +616,10 @@ class BeliefMessage:
 
     Its posterior of k−1 in information form (``info`` (N, m, m), ``vec`` (N, m), ``known`` (N,)),
     and its range readings of step k: ``readings`` (N, p), NaN where it read no HDV, with their
-    ``sigma`` (N,).  Exactly what ``estimation/ci_diffusion.ci_diffusion_step`` takes of a neighbour.
+    ``sigma`` (N,).  Exactly what ``estimation/ci_diffusion.ci_diffusion_step`` takes of a neighbour:
+    with ``trace`` (N,), tr P of each block it knows (NaN elsewhere) — the sender's CI weight, computed
+    once by the sender (``Belief.trace``) instead of by every receiver from Ω (None: computed on encoding).
+    A decoded message has the attributes of a ``Belief`` that fusion reads (info, vec, known, trace).
     """
 
     step: int
@@ -627,15 +630,21 @@ class BeliefMessage:
     readings: np.ndarray = field(repr=False)
     sigma: np.ndarray = field(repr=False)
     sent_at: float = 0.0
+    trace: np.ndarray | None = field(default=None, repr=False)
 
 
-_BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at"})
+_BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at", "tr"})
 _BELIEF_PREFIX = _belief_prefix()
 
 
 def encode_belief_message(m: BeliefMessage) -> bytes:
     y = np.asarray(m.readings, dtype=float)
     read = np.isfinite(y).all(axis=1)
+    known = np.asarray(m.known, dtype=bool)
+    trace = m.trace
+    if trace is None:
+        trace = np.full(known.shape, np.nan)
+        trace[known] = np.trace(np.linalg.inv(m.info[known]), axis1=1, axis2=2)
     return _pack(
         "ci",
         {
@@ -648,6 +657,7 @@ def encode_belief_message(m: BeliefMessage) -> bytes:
             "rd": [bool(x) for x in read],
             "sg": pack_array(m.sigma),
             "at": float(m.sent_at),
+            "tr": pack_array(np.where(known, trace, 0.0)),  # unknown blocks travel as 0
         },
     )
 
@@ -681,7 +691,8 @@ def decode_belief_message(
     y = _unpack_array(o["y"], "readings", (N, p))
     read = _bools(o, "rd", N)
     sigma = _unpack_array(o["sg"], "sigma", (N,))
-    if not np.allclose(info, np.swapaxes(info, 1, 2), rtol=1e-9, atol=1e-9 * (1.0 + np.abs(info).max(initial=0.0))):
+    scale = 1.0 + np.abs(info).max(initial=0.0)
+    if np.abs(info - np.swapaxes(info, 1, 2)).max(initial=0.0) > 2e-9 * scale:  # np.allclose's bound, at most
         raise CodecError("info: not symmetric")
     if known.any():
         try:
@@ -690,5 +701,8 @@ def decode_belief_message(
             raise CodecError("info: not positive definite on a block it says it knows") from None
     if np.any(sigma[read] <= 0):
         raise CodecError("sigma: must be > 0 where a reading is sent")
+    trace = _unpack_array(o["tr"], "trace", (N,))
+    if np.any(trace[known] <= 0):
+        raise CodecError("trace: must be > 0 on every block it says it knows")
     readings = np.where(read[:, None], y, np.nan)
-    return BeliefMessage(step, who, info, vec, known, readings, sigma, _float(o, "at"))
+    return BeliefMessage(step, who, info, vec, known, readings, sigma, _float(o, "at"), np.where(known, trace, np.nan))

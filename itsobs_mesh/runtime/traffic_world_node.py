@@ -40,7 +40,7 @@ class TrafficWorldProcess(WorldProcess):
         sc, steps, n = self.scenario, self.steps, self.n
         self.shape = TrafficSetup.from_scenario(sc).shape  # (N, m, p)
         N, m, _ = self.shape
-        self.tw = TrafficWorld(sc, self.seed)
+        self.tw = TrafficWorld(sc, self.seed, defer_redundancy=True)  # κ after the run, off the clock
         self.tw.schedule = {}  # its faults come from the run's fault state (resolve's argument)
         self.pos_idx = list(self.tw.pos_idx)
         self.dim = N * m
@@ -175,8 +175,9 @@ class TrafficWorldProcess(WorldProcess):
                 missing = [a for i, a in enumerate(self.ids) if last[i] and a in present and a not in self.finals]
                 left = deadline - time.monotonic()
                 if not missing or left <= 0 or self.exit_reason:
-                    return
+                    break
                 self.cond.wait(min(left, 0.1))
+        self.tw.redundancy()  # κ of every step, deferred off the clock: before the world reports done
 
     # ----------------------------------------------------------------- reports
     def mse_series(self) -> np.ndarray:
@@ -210,7 +211,7 @@ class TrafficWorldProcess(WorldProcess):
                 "observer": "ci-diffusion",
                 **summary,
                 "trackability": tw.track.summary(sc.dt),
-                "redundancy": tw.red.summary(),
+                "redundancy": tw.redundancy().summary(),
                 "traffic_events": [{"step": k, "event": e} for k, e in tw.events],
                 "traffic_alarms": [a.to_json() for a in tw.track.alarms],
             }

@@ -43,7 +43,7 @@ class WorldStep:
 class TrafficWorld:
     """Steps a ``[traffic] kind = "sumo"`` scenario's world; a context manager (it holds SUMO)."""
 
-    def __init__(self, scenario: Scenario, seed: int):
+    def __init__(self, scenario: Scenario, seed: int, *, defer_redundancy: bool = False):
         self.scenario, self.seed = scenario, seed
         self.av_ids, self.hdv_ids = scenario.av_ids, scenario.hdv_ids
         n, N = len(self.av_ids), len(self.hdv_ids)
@@ -69,6 +69,10 @@ class TrafficWorld:
             alarm_after=int(round(scenario.traffic.alarm_after / dt)),
         )
         self.red = Redundancy(self.av_ids, self.hdv_ids)
+        # a realtime world process has no time for κ at every tick: it keeps the inputs and computes the
+        # same Redundancy after the run (redundancy()); WorldStep.kappa is then (0, 0)
+        self.defer_redundancy = defer_redundancy
+        self._red_inputs: list[tuple[frozenset, frozenset, np.ndarray]] = []
         self.noise = SensorNoise(seed, (n, N, self.p))
         self.state = FaultState()
         self.events: list[tuple[int, str]] = []
@@ -133,7 +137,14 @@ class TrafficWorld:
         self.events.extend((k, f"alarm: {a.describe()}") for a in raised)
         self.events.extend((k, f"alarm cleared: {a.av} sees {a.hdv} again") for a in cleared)
         live_existing = frozenset(a for a in existing if a[0] in active and a[1] in active)
-        kappa = self.red.update(live_existing, active, reads)
+        if self.defer_redundancy:
+            last = self._red_inputs[-1] if self._red_inputs else None
+            if last is not None and last[0] == live_existing:
+                live_existing = last[0]  # one object per topology: the kept inputs stay small
+            self._red_inputs.append((live_existing, active, reads))
+            kappa = (0, 0)
+        else:
+            kappa = self.red.update(live_existing, active, reads)
         senders: dict[int, list[int]] = {i: [] for i in range(len(av_ids))}
         index = self.index
         for u, v in delivered:
@@ -154,6 +165,13 @@ class TrafficWorld:
             kappa,
             tuple(e for _, e in self.events[self._first :]),
         )
+
+    def redundancy(self) -> Redundancy:
+        """The run's Redundancy so far (with ``defer_redundancy``, computed now from the kept inputs)."""
+        for args in self._red_inputs:
+            self.red.update(*args)
+        self._red_inputs.clear()
+        return self.red
 
     def close(self) -> None:
         self.src.close()

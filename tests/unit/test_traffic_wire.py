@@ -1,7 +1,8 @@
 """A traffic run whose AVs share their beliefs only as encoded BeliefMessages equals simulate_traffic.
 
 The world (traffic/world.py) says which arcs deliver and what each AV read; each AV keeps only its own
-belief and steps on the messages it decodes — what a distributed run does, without Zenoh.
+belief and steps on the messages it decodes (fusing the decoded messages themselves, with the trace
+their sender computed) — what a distributed run does, without Zenoh.
 """
 
 from __future__ import annotations
@@ -35,7 +36,16 @@ def test_message_passing_equals_simulate():
             w = world.step()
             bus = {
                 a: encode_belief_message(
-                    BeliefMessage(k, a, belief[i].info, belief[i].vec, belief[i].known, w.readings[i], world.sigma[i])
+                    BeliefMessage(
+                        k,
+                        a,
+                        belief[i].info,
+                        belief[i].vec,
+                        belief[i].known,
+                        w.readings[i],
+                        world.sigma[i],
+                        trace=belief[i].trace,
+                    )
                 )
                 for i, a in enumerate(av_ids)
                 if w.active_mask[i]
@@ -53,7 +63,7 @@ def test_message_passing_equals_simulate():
                 new[i] = ci_diffusion_step(
                     fm,
                     belief[i],
-                    [Belief(h.info, h.vec, h.known) for h in heard],
+                    heard,  # as the agent does (runtime/agent/traffic.py): the decoded messages themselves
                     np.stack([own.readings, *(h.readings for h in heard)]),
                     np.stack([own.sigma, *(h.sigma for h in heard)]),
                 )

@@ -61,6 +61,10 @@ class Inbox:
     # step -> sender -> (message, monotonic time from which it may be used)
     msgs: dict[int, dict[str, tuple[codec.AvMessage, float]]] = field(default_factory=dict)
     newest_tick: int = 0  # the newest step of a tick received (taken or not)
+    # moving traffic: a lockstep AV takes every tick in order (the world ticks every AV at every step and
+    # goes on without the idle ones, whose ticks queue: none may be skipped, a step it is on the road in
+    # could be among them)
+    in_order: bool = False
 
     # ------------------------------------------------------------------ ticks
     def file_tick(self, payload: bytes, done: int) -> tuple[codec.SensorReading | None, str]:
@@ -96,7 +100,7 @@ class Inbox:
         when the tick of ``step`` is missing (the AV fell behind the world's clock, or joins a running
         run), to the oldest tick it still has (a step whose next tick is here does not wait)."""
         later = [s for s in self.ticks if s > step]
-        if not later:
+        if not later or (self.in_order and step in self.ticks):
             return None
         newest = max(later)
         if self.ticks[newest].deadline_ms == 0:

@@ -91,15 +91,23 @@ class TrafficAgentCore(AgentCore):
         def decode(payload: bytes, sender: str) -> codec.BeliefMessage:
             return codec.decode_belief_message(payload, sender=sender, hdvs=N, m=m, p=p)
 
-        self.inbox = Inbox(self.me, None, traffic=(N, p), decode=decode)
+        self.inbox = Inbox(self.me, None, traffic=(N, p), decode=decode, in_order=True)
 
     def on_message(self, key: str, payload: bytes, now: float) -> None:
-        """As :meth:`AgentCore.on_message`; a message of a step already finished is one its tick did not
-        name (in lockstep the AV waits for every sender): out of range, expected, counted as ``unused``."""
+        """As :meth:`AgentCore.on_message`, but a message its tick of that step does not name (its arc does not
+        deliver), or of a step already finished (in lockstep the AV waits for every sender it names), is
+        counted as ``unused`` and not even decoded: an AV hears every other AV, most of them out of range."""
         step = codec.peek_av_step(payload)
-        if step is not None and self.k - STALE_KEEP < step <= self.k and key in self._sender_of:
-            self.counters.unused += 1
-            return
+        sender = self._sender_of.get(key)
+        if step is not None and sender is not None:
+            if self.k - STALE_KEEP < step <= self.k:
+                self.counters.unused += 1
+                return
+            st = self._step
+            tick = st.reading if st is not None and st.reading.step == step else self.inbox.ticks.get(step)
+            if tick is not None and sender not in tick.traffic.senders:  # not decoded: its arc does not deliver
+                self.counters.unused += 1
+                return
         super().on_message(key, payload, now)
 
     def _observer_status(self) -> dict:
@@ -116,7 +124,7 @@ class TrafficAgentCore(AgentCore):
         t = r.traffic
         y, sigma = (t.readings, t.sigma) if t.active else (self._no_readings, self._no_sigma)
         b = self.belief
-        return codec.BeliefMessage(r.step, self.me, b.info, b.vec, b.known, y, sigma)
+        return codec.BeliefMessage(r.step, self.me, b.info, b.vec, b.known, y, sigma, trace=b.trace)
 
     def _begin_wait(self, now: float, out: list[Action]) -> None:
         st = self._step
@@ -150,7 +158,7 @@ class TrafficAgentCore(AgentCore):
             self.belief = ci_diffusion_step(
                 self.fm,
                 self.belief,
-                [Belief(m.info, m.vec, m.known) for m in heard],
+                heard,  # decoded BeliefMessages: what fusion reads of a Belief, tr P as the sender computed it
                 np.stack([t.readings, *(m.readings for m in heard)]),
                 np.stack([t.sigma, *(m.sigma for m in heard)]),
             )
@@ -164,7 +172,9 @@ class TrafficAgentCore(AgentCore):
             b = self.belief
             out.append(
                 PublishFinal(
-                    codec.BeliefMessage(step + 1, self.me, b.info, b.vec, b.known, self._no_readings, self._no_sigma)
+                    codec.BeliefMessage(
+                        step + 1, self.me, b.info, b.vec, b.known, self._no_readings, self._no_sigma, trace=b.trace
+                    )
                 )
             )
             self.done = True
