@@ -50,10 +50,14 @@ class FilterModel:
     A_inv_T: np.ndarray = field(init=False, repr=False)
     Q_inv: np.ndarray = field(init=False, repr=False)
     initial_info: np.ndarray = field(init=False, repr=False)
+    identity: np.ndarray = field(init=False, repr=False)
+    _measured: list = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "A_inv_T", np.linalg.inv(self.A).T)
         object.__setattr__(self, "Q_inv", np.linalg.inv(self.Q))
+        object.__setattr__(self, "identity", np.eye(self.A.shape[0]))
+        object.__setattr__(self, "_measured", list(self.measured))
 
     @classmethod
     def from_model(cls, model: MotionModel, input_variance: float, measured: tuple[int, ...]) -> "FilterModel":
@@ -93,12 +97,16 @@ class Belief:
         info = 0.5 * (self.info + np.swapaxes(self.info, 1, 2))
         object.__setattr__(self, "info", info)
         known = self.known
-        N, m = self.vec.shape
-        cov = np.full((N, m, m), np.nan)
-        mean = np.full((N, m), np.nan)
-        if known.any():
-            cov[known] = np.linalg.inv(info[known])
-            mean[known] = np.einsum("hab,hb->ha", cov[known], self.vec[known])
+        if known.all():  # the common case, without the masked copies
+            cov = np.linalg.inv(info)
+            mean = np.einsum("hab,hb->ha", cov, self.vec)
+        else:
+            N, m = self.vec.shape
+            cov = np.full((N, m, m), np.nan)
+            mean = np.full((N, m), np.nan)
+            if known.any():
+                cov[known] = np.linalg.inv(info[known])
+                mean[known] = np.einsum("hab,hb->ha", cov[known], self.vec[known])
         object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "trace", np.trace(cov, axis1=1, axis2=2))
         object.__setattr__(self, "mean", mean)
@@ -116,10 +124,10 @@ def fuse(own: Belief, heard: Sequence[Belief]) -> tuple[np.ndarray, np.ndarray, 
 
     Returns the fused (Ω̄, q̄) and which HDVs some source knows."""
     sources = [own, *heard]
-    info = np.stack([b.info for b in sources])  # (s, N, m, m)
-    vec = np.stack([b.vec for b in sources])  # (s, N, m)
-    known = np.stack([b.known for b in sources])  # (s, N)
-    tr = np.stack([b.trace for b in sources])
+    info = np.array([b.info for b in sources])  # (s, N, m, m)
+    vec = np.array([b.vec for b in sources])  # (s, N, m)
+    known = np.array([b.known for b in sources])  # (s, N)
+    tr = np.array([b.trace for b in sources])
     w = np.where(known, 1.0 / np.where(known, tr, 1.0), 0.0)
     nobody = ~known.any(axis=0)
     w[0, nobody] = 1.0  # an HDV nobody knows yet: keep the AV's own (weak) belief
@@ -132,7 +140,7 @@ def predict(model: FilterModel, info: np.ndarray, vec: np.ndarray) -> tuple[np.n
     Ait = model.A_inv_T
     M = Ait @ info @ Ait.T  # (N, m, m)
     L = np.swapaxes(np.linalg.solve(M + model.Q_inv, np.swapaxes(M, 1, 2)), 1, 2)  # M (M + Q⁻¹)⁻¹
-    I_L = np.eye(model.m) - L
+    I_L = model.identity - L
     return I_L @ M, np.einsum("hab,hb->ha", I_L, vec @ Ait.T)
 
 
@@ -147,12 +155,12 @@ def add_readings(
     have = np.isfinite(readings[..., 0])  # (r, N)
     prec = np.where(have, 1.0 / np.where(have, sigma, 1.0) ** 2, 0.0)  # (r, N)
     total = prec.sum(axis=0)  # (N,)
-    weighted = np.where(have[..., None], readings, 0.0) * prec[..., None]  # (r, N, p)
+    weighted = (np.where(have[..., None], readings, 0.0) * prec[..., None]).sum(axis=0)  # (N, p)
+    idx = model._measured
     info = info.copy()
     vec = vec.copy()
-    for t, idx in enumerate(model.measured):
-        info[:, idx, idx] += total
-        vec[:, idx] += weighted[:, :, t].sum(axis=0)
+    info[:, idx, idx] += total[:, None]  # the measured indices' diagonal entries
+    vec[:, idx] += weighted
     return info, vec, total > 0
 
 
@@ -164,8 +172,9 @@ def ci_diffusion_step(
     info, vec = predict(model, info, vec)
     info, vec, read = add_readings(model, info, vec, readings, sigma)
     b = Belief(info, vec, known | read)
-    spread = sum(b.cov[:, i, i] for i in model.measured) / len(model.measured)
-    lost = b.known & (np.nan_to_num(spread) > FORGET_SIGMA**2)
+    idx = model._measured
+    spread = b.cov[:, idx, idx].mean(axis=1)  # NaN where unknown: never lost
+    lost = b.known & (spread > FORGET_SIGMA**2)
     if not lost.any():
         return b
     info, vec = info.copy(), vec.copy()

@@ -124,11 +124,13 @@ class TrafficWorld:
         active_mask = np.array([a in active for a in av_ids])
         positions = {a: snap.av_position[a] for a in active}
         in_range = arcs_in_range(positions, sc.radio, self.allowed)
-        existing = {a: d for a, d in in_range.items() if not state.arc_blocked(a)}
-        delivered = frozenset(
-            a
-            for a in delivering_arcs(existing, sc.radio, self.seed, k)
-            if a[0] in active and a[1] in active and state.delivered(a, k, self.seed, self.deadline_ms)
+        # positions hold only the active AVs: every arc is between active ones; with no arc fault in force
+        # (the common case) the delivery rule passes every arc, and is not asked arc by arc
+        arc_faults = bool(state.down or state.partitions or state.loss or state.delay_ms)
+        existing = {a: d for a, d in in_range.items() if not state.arc_blocked(a)} if arc_faults else in_range
+        radio = delivering_arcs(existing, sc.radio, self.seed, k)
+        delivered = (
+            frozenset(a for a in radio if state.delivered(a, k, self.seed, self.deadline_ms)) if arc_faults else radio
         )
         hdv_pos = snap.hdv_position(tuple(self.pos_idx))
         reads = sensed(self.plan, positions, hdv_pos, snap.hdv_present) & active_mask[:, None]
@@ -136,7 +138,7 @@ class TrafficWorld:
         trackable, raised, cleared = self.track.update(k, delivered, reads, active_mask, snap.hdv_present)
         self.events.extend((k, f"alarm: {a.describe()}") for a in raised)
         self.events.extend((k, f"alarm cleared: {a.av} sees {a.hdv} again") for a in cleared)
-        live_existing = frozenset(a for a in existing if a[0] in active and a[1] in active)
+        live_existing = frozenset(existing)
         if self.defer_redundancy:
             last = self._red_inputs[-1] if self._red_inputs else None
             if last is not None and last[0] == live_existing:

@@ -156,7 +156,7 @@ def test_without_libsumo_one_line_says_what_to_install(tmp_path, capsys, monkeyp
     assert "traffic.kind" in line and "pip install 'itsobs-mesh[traffic]'" in line
 
 
-@pytest.mark.parametrize("command", ["analyze", "design", "run"])
+@pytest.mark.parametrize("command", ["analyze", "design"])  # `run` runs moving traffic (test_traffic_runtime.py)
 def test_commands_of_the_fixed_network_refuse_moving_traffic_in_one_line(capsys, command):
     assert main([command, str(MERGE)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
