@@ -3,6 +3,7 @@ Kalman filter per AV and a centralized Kalman filter, on the shipped SUMO scenar
 
     python benchmarks/bench_traffic.py                 # highway-merge and dense-32, 80 s each
     python benchmarks/bench_traffic.py --only merge --steps 400
+    python benchmarks/bench_traffic.py --only realtime --steps 400   # `run --mode realtime` of dense-32
 
 For each method: position coverage (fraction of scored AV×HDV×steps with error < 1 m / < 0.5 m) over
 every scored step and over trackable ones, position RMSE (over estimates held) and its ratio to the
@@ -10,8 +11,14 @@ centralized filter's, per-HDV and per-AV RMSE spread, and NEES (mean of eᵀP⁻
 carry covariances.  Then the speed of `simulate` on the merge scenario without baselines: steps/s
 (wall and this process's CPU time: on a shared host the CPU figure is the one to compare),
 its ratio to the 200 steps/s target and to real time (20 Hz), and SUMO's own share measured alone.
+Then (``realtime``) the distributed run of dense-32 at 20 Hz (a world process and 32 AV processes over
+Zenoh, ``run --mode realtime``): the ticks the world sent late by more than dt/2 (its overruns), the
+rate it held against 20 Hz, the senders' messages the AVs missed at their deadline against every
+delivery the radio made, and the CPU time per step of the world and of all agents (read from /proc)
+against the 100 ms two cores have per 50 ms step.
 Targets (issue 18.8): on trackable steps coverage within 5 % of central and RMSE ≤ 1.5× central;
-far above local-only; ≥ 200 steps/s on the merge scenario.
+far above local-only; ≥ 200 steps/s on the merge scenario; realtime 20 Hz on dense-32 with zero
+world overruns.
 """
 
 from __future__ import annotations
@@ -102,17 +109,75 @@ def speed(steps: int | None) -> None:
         print(f"   host load average (1 min) during the run: {f.read().split()[0]} on {os.cpu_count()} CPUs")
 
 
+def realtime(steps: int | None) -> None:
+    import threading
+
+    from itsobs_mesh.runtime.launcher import run_scenario
+
+    path = SCENARIOS / FILES["dense"]
+    s = load_scenario(path)
+    n = steps or s.steps
+    cpu: dict[str, float] = {}
+    first: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+
+    def sample(pids: dict) -> None:  # each child's utime + stime, until it is gone
+        while pids:
+            for name, pid in list(pids.items()):
+                try:
+                    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    cpu[name] = (int(f[11]) + int(f[12])) / tick
+                except (OSError, IndexError, ValueError):
+                    pids.pop(name)
+            time.sleep(0.1)
+
+    def ready(info: dict) -> None:  # the clock starts now: CPU spent joining is not the step's
+        pids = {k: v for k, v in info["pids"].items() if k == "world" or k.startswith("av-")}
+        threading.Thread(target=sample, args=(pids,), daemon=True).start()
+        time.sleep(0.3)
+        first.update(cpu)
+
+    res = run_scenario(path, mode="realtime", steps=n, join_timeout=120, run_timeout=300 + 3 * n * s.dt, on_ready=ready)
+    d = res.summary
+    misses = sum(r.get("deadline_misses") or 0 for r in d["per_av"].values())
+    delivered = sum(r.get("received") or 0 for r in d["per_av"].values()) + misses
+    world = cpu.get("world", 0.0) - first.get("world", 0.0)
+    agents = sum(v - first.get(k, 0.0) for k, v in cpu.items() if k.startswith("av-"))
+    print(
+        f"\n== realtime: run {s.name} --mode realtime, {d['steps']} steps at {1 / s.dt:.0f} Hz, {len(s.av_ids)} AV processes"
+    )
+    print(
+        f"   world overruns (ticks late by > dt/2): {d['world_overruns']} of {d['steps']} "
+        f"({100 * d['world_overruns'] / max(d['steps'], 1):.1f} %); held {d['steps'] / d['wall_s']:.1f} Hz = "
+        f"{d['steps'] / d['wall_s'] * s.dt:.2f}× 20 Hz; fan-out max {d['world_fanout_max_ms']:.1f} ms"
+    )
+    print(
+        f"   AV deadline misses: {misses} of {delivered} deliveries ({100 * misses / max(delivered, 1):.1f} %); "
+        f"coverage <1 m {pct(d['coverage']['1m'])} (trackable {pct(d['coverage_trackable']['1m'])}), "
+        f"RMSE {d['rmse_position']:.3f} m"
+    )
+    print(
+        f"   CPU per step: world {1000 * world / max(d['steps'], 1):.1f} ms, all agents "
+        f"{1000 * agents / max(d['steps'], 1):.1f} ms = {(world + agents) / max(d['steps'], 1) / (2 * s.dt):.2f}× "
+        f"the {2000 * s.dt:.0f} ms two cores have per step"
+    )
+    with open("/proc/loadavg") as f:
+        print(f"   host load average (1 min) at the end: {f.read().split()[0]} on {os.cpu_count()} CPUs")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("merge", "dense", "speed"), action="append")
+    ap.add_argument("--only", choices=("merge", "dense", "speed", "realtime"), action="append")
     ap.add_argument("--steps", type=int, help="steps per scenario (default: the scenario's, 80 s)")
     args = ap.parse_args()
-    parts = args.only or ["merge", "dense", "speed"]
+    parts = args.only or ["merge", "dense", "speed", "realtime"]
     for name in ("merge", "dense"):
         if name in parts:
             quality(name, args.steps)
     if "speed" in parts:
         speed(args.steps)
+    if "realtime" in parts:
+        realtime(args.steps)
     return 0
 
 

@@ -132,6 +132,7 @@ class Counters:
     rejoins: int = 0  # times the AV was cut off for > REJOIN_GAP ticks and restarted from its neighbours
     fault_lag: int = 0  # ticks that named a fault which had not arrived within FAULT_WAIT_S
     unused: int = 0  # moving traffic: messages of a finished step that its tick did not name (out of range)
+    predicted_only: int = 0  # moving traffic, realtime: steps on the road skipped behind the clock (predicted)
     miss_first: int | None = None  # the first and last step with a deadline miss
     miss_last: int | None = None
 

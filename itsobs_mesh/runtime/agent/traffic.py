@@ -117,8 +117,21 @@ class TrafficAgentCore(AgentCore):
         return self._step.reading.traffic.senders
 
     def _catch_up(self, step: int, nxt: int) -> None:
+        """Realtime, behind the world's clock: skip to the tick of ``nxt``.  The steps skipped that the AV
+        was on the road in are predicted without readings or neighbours (its belief stays on the world's
+        clock), and their misses are the senders those ticks named (not every other AV)."""
+        skipped = [self.inbox.ticks.get(s) for s in range(step, nxt)]
+        named = sum(len(t.traffic.senders) for t in skipped if t is not None and t.traffic.active)
         super()._catch_up(step, nxt)
         self.fresh = False  # a CI belief needs no neighbour to start from: a (re)joining AV has its own
+        if not self.started:
+            return
+        c = self.counters
+        c.deadline_misses += named - (nxt - step) * len(self.in_nbrs)
+        for t in skipped:
+            if t is not None and t.traffic.active:
+                self.belief = ci_diffusion_step(self.fm, self.belief, [], self._no_readings[:0], self._no_sigma[:0])
+                self.counters.predicted_only += 1
 
     def _message(self, r: codec.SensorReading, fresh: bool = False) -> codec.BeliefMessage:
         t = r.traffic
