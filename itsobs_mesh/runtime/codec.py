@@ -706,3 +706,116 @@ def decode_belief_message(
         raise CodecError("trace: must be > 0 on every block it says it knows")
     readings = np.where(read[:, None], y, np.nan)
     return BeliefMessage(step, who, info, vec, known, readings, sigma, _float(o, "at"), np.where(known, trace, np.nan))
+
+
+# TrafficSnapshot (moving traffic, for the recorder) -------------------------------------
+
+
+@dataclass(frozen=True)
+class TrafficSnapshot:
+    """What the recorder draws of step k of a moving-traffic run, from the world (``world/truth``).
+
+    Attributes
+    ----------
+    step : k.
+    vehicles : every vehicle on the road, (SUMO id, x, y, length, width).
+    delivered : the arcs (u, v) whose message of k was delivered.
+    active : (n,) bool, the AVs that took step k.
+    reads : (n, N) bool, who read whom at k;  ``trackable`` (n, N) bool.
+    err : (n, N) position errors of the AVs' posteriors of k (NaN: not scored, inf: no estimate).
+    estimates : (n, N, 2) their position estimates (NaN where none).
+    events : the step's events (road entries, blind alarms).
+    """
+
+    step: int
+    vehicles: tuple[tuple[str, float, float, float, float], ...]
+    delivered: tuple[tuple[str, str], ...]
+    active: np.ndarray = field(repr=False)
+    reads: np.ndarray = field(repr=False)
+    trackable: np.ndarray = field(repr=False)
+    err: np.ndarray = field(repr=False)
+    estimates: np.ndarray = field(repr=False)
+    events: tuple[str, ...] = ()
+
+
+_SNAPSHOT_FIELDS = frozenset({"k", "veh", "dl", "act", "rd", "tk", "err", "est", "ev"})
+
+
+def _raw(a: np.ndarray, dtype: str) -> dict:
+    a = np.ascontiguousarray(a, dtype=dtype)
+    return {"d": dtype, "s": list(a.shape), "b": a.tobytes()}
+
+
+def _from_raw(obj: Any, what: str, dtype: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """An array of ``dtype`` ('|b1' or '<f8', NaN and inf allowed) of ``shape`` (None: any length)."""
+    if not isinstance(obj, dict) or set(obj) != {"d", "s", "b"} or obj["d"] != dtype:
+        raise CodecError(f"{what}: not a {dtype} array record")
+    s, b = obj["s"], obj["b"]
+    if not isinstance(s, list) or len(s) != len(shape) or not all(type(d) is int and d >= 0 for d in s):
+        raise CodecError(f"{what}: bad shape {s!r}")
+    if any(e is not None and e != d for e, d in zip(shape, s)):
+        raise CodecError(f"{what}: shape {tuple(s)} != expected {shape}")
+    dt = np.dtype(dtype)
+    if not isinstance(b, bytes) or len(b) != math.prod(s) * dt.itemsize:
+        raise CodecError(f"{what}: its bytes do not fit shape {tuple(s)}")
+    a = np.frombuffer(b, dtype=dt).reshape(s)
+    if dtype == "|b1" and not np.isin(np.frombuffer(b, dtype=np.uint8), (0, 1)).all():
+        raise CodecError(f"{what}: not booleans")
+    if dtype == "<f8" and np.isneginf(a).any():
+        raise CodecError(f"{what}: contains -inf")
+    return a
+
+
+def encode_traffic_snapshot(s: TrafficSnapshot) -> bytes:
+    return _pack(
+        "tf",
+        {
+            "k": s.step,
+            "veh": [[v[0], float(v[1]), float(v[2]), float(v[3]), float(v[4])] for v in s.vehicles],
+            "dl": [list(a) for a in s.delivered],
+            "act": _raw(s.active, "|b1"),
+            "rd": _raw(s.reads, "|b1"),
+            "tk": _raw(s.trackable, "|b1"),
+            "err": _raw(s.err, "<f8"),
+            "est": _raw(s.estimates, "<f8"),
+            "ev": list(s.events),
+        },
+    )
+
+
+def decode_traffic_snapshot(payload: bytes, *, avs: int | None = None, hdvs: int | None = None) -> TrafficSnapshot:
+    """Decode and validate a :class:`TrafficSnapshot` of ``avs`` AVs and ``hdvs`` HDVs."""
+    o = _unpack(payload, "tf", _SNAPSHOT_FIELDS)
+    veh = o["veh"]
+    ok = isinstance(veh, list) and all(
+        isinstance(v, list)
+        and len(v) == 5
+        and isinstance(v[0], str)
+        and all(isinstance(x, float) and math.isfinite(x) for x in v[1:])
+        for v in veh
+    )
+    if not ok:
+        raise CodecError("vehicles: expected [[sumo id, x, y, length, width], ...]")
+    dl = o["dl"]
+    if not isinstance(dl, list) or not all(
+        isinstance(a, list) and len(a) == 2 and all(type(x) is str for x in a) for a in dl
+    ):
+        raise CodecError("delivered: expected [[u, v], ...]")
+    ev = o["ev"]
+    if not isinstance(ev, list) or not all(type(e) is str for e in ev):
+        raise CodecError("events: expected a list of strings")
+    act = _from_raw(o["act"], "active", "|b1", (avs,))
+    n = act.shape[0]
+    reads = _from_raw(o["rd"], "reads", "|b1", (n, hdvs))
+    N = reads.shape[1]
+    return TrafficSnapshot(
+        _int(o, "k", 1),
+        tuple((v[0], v[1], v[2], v[3], v[4]) for v in veh),
+        tuple((a[0], a[1]) for a in dl),
+        act,
+        reads,
+        _from_raw(o["tk"], "trackable", "|b1", (n, N)),
+        _from_raw(o["err"], "err", "<f8", (n, N)),
+        _from_raw(o["est"], "estimates", "<f8", (n, N, 2)),
+        tuple(ev),
+    )

@@ -557,7 +557,14 @@ def run_recorder(options: RecorderOptions) -> int:
         scenario = load_scenario(o.scenario)
         if not o.settle > 0:
             raise ValueError(f"--settle {o.settle}: expected a positive number of seconds")
-        proc = RecorderProcess(scenario, Keys(o.run or scenario.name), o.out, settle_s=o.settle, launcher=o.launcher)
+        if scenario.traffic.kind == "sumo":  # moving traffic: the world's snapshots (traffic_recorder_node.py)
+            from itsobs_mesh.runtime.traffic_recorder_node import TrafficRecorderProcess
+
+            proc = TrafficRecorderProcess(scenario, Keys(o.run or scenario.name), o.out, launcher=o.launcher)
+        else:
+            proc = RecorderProcess(
+                scenario, Keys(o.run or scenario.name), o.out, settle_s=o.settle, launcher=o.launcher
+            )
         conf = o.endpoints.config()
     except (ValueError, OSError) as exc:
         print(f"itsobs-mesh recorder: error: {exc}", file=sys.stderr)

@@ -52,6 +52,9 @@ class TrafficWorldProcess(WorldProcess):
         self.trackable = np.zeros((steps + 1, n, N), dtype=bool)
         self.nees_sum, self.nees_count = 0.0, 0
         self.last_step: WorldStep | None = None
+        # with a recorder in the run: each step's world and vehicles, until its snapshot is sent
+        self._frames: dict[int, tuple[WorldStep, tuple]] = {}
+        self._truth_pub = None
 
     def close(self) -> None:
         self.tw.close()
@@ -131,6 +134,9 @@ class TrafficWorldProcess(WorldProcess):
         faults = timeline.state_at(k) if timeline.seq >= 0 else ArcFaults()
         w = self.tw.resolve(faults)
         self.last_step = w
+        self._truth_pub = truth_pub
+        if self.live is not None and self.live.present("recorder"):
+            self._frames[k] = (w, self.tw.src.vehicles())
         self.truth[k] = w.snap.hdv_truth
         self.present[k] = w.snap.hdv_present
         self.trackable[k] = w.trackable
@@ -157,6 +163,24 @@ class TrafficWorldProcess(WorldProcess):
             self.fanout_slow.append(k)
         with self.cond:
             self.k = k
+        # the lockstep barrier of step k−1 is behind us: every posterior of k−2 has arrived
+        self._send_snapshot(k - 2)
+
+    def _send_snapshot(self, k: int) -> None:
+        """Step k for the recorder (``codec.TrafficSnapshot`` on ``world/truth``), if one records the run."""
+        frame = self._frames.pop(k, None)
+        if frame is None or self._truth_pub is None:
+            return
+        w, vehicles = frame
+        with self.cond:
+            err, est, active = self.err[k].copy(), self.est[k].copy(), self.active[k].copy()
+        snap = codec.TrafficSnapshot(
+            k, vehicles, tuple(sorted(w.delivered)), active, w.reads, w.trackable, err, est, w.events
+        )
+        try:
+            self._truth_pub.put(codec.encode_traffic_snapshot(snap))
+        except Exception as exc:  # the session closing under us: the recording is not the run's result
+            log.debug("world: snapshot of step %d not sent: %s", k, exc)
 
     def _waiting(self, k: int) -> list[str]:
         """The lockstep barrier waits only for the AVs that take step k."""
@@ -177,6 +201,8 @@ class TrafficWorldProcess(WorldProcess):
                 if not missing or left <= 0 or self.exit_reason:
                     break
                 self.cond.wait(min(left, 0.1))
+        for k in sorted(self._frames):  # the last steps' posteriors (the finals) are in
+            self._send_snapshot(k)
         self.tw.redundancy()  # κ of every step, deferred off the clock: before the world reports done
 
     # ----------------------------------------------------------------- reports

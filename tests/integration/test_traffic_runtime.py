@@ -133,3 +133,37 @@ def test_run_refuses_design_and_isolate_on_traffic(tmp_path):
             env=env,
         )
         assert out.returncode == 2 and out.stderr.startswith("error: ") and "Traceback" not in out.stderr, out.stderr
+
+
+def test_run_record_writes_the_map_recording_of_simulate(tmp_path):
+    """`run --record` on moving traffic: the recorder writes the layout of `simulate --record` (one writer),
+    every step, with the same per-AV errors and the same blind alarms as simulate's recording."""
+    from itsobs_mesh.cli import main
+    from itsobs_mesh.runtime.recorder_node import launcher_extra
+    from itsobs_mesh.runtime.recording import read_recording
+
+    steps = 60  # the merge raises its first blind alarms at step 41
+    path = _merge(tmp_path, steps)
+    sim_file, run_file = tmp_path / "sim.rrd", tmp_path / "run.rrd"
+    assert main(["simulate", str(path), "--record", str(sim_file), "--json"]) == 0
+    res = _run(path, extra=[launcher_extra(run_file)])
+    assert res.summary["recording"]["ok"], res.summary["recording"]
+    sim, got = read_recording(sim_file), read_recording(run_file)
+    assert got.has_blueprint and got.av_ids == sim.av_ids and got.hdv_ids == sim.hdv_ids
+    every = np.arange(1, steps + 1)
+    sc = load_scenario(path)
+    for entity in ("map", "map/vehicles/av", "map/vehicles/hdv", "map/links", "map/rays"):
+        assert entity in got.entity_steps, entity
+    for entity in ("map/vehicles/av", "map/links", *(f"map/estimate/{a}" for a in sc.av_ids)):
+        assert np.array_equal(got.entity_steps[entity], every), entity
+    for a in sc.av_ids:
+        assert np.array_equal(got.mse[a].steps, sim.mse[a].steps), a
+        np.testing.assert_allclose(got.mse[a].values, sim.mse[a].values, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(
+        got.scalars["traffic/trackable_fraction"].values, sim.scalars["traffic/trackable_fraction"].values
+    )
+
+    def alarms(rec) -> list:
+        return sorted((e.step, e.data["hdv"], tuple(e.data["avs"])) for e in rec.events if e.kind == "alarm")
+
+    assert alarms(got) == alarms(sim) and alarms(sim)
