@@ -1,0 +1,160 @@
+"""The traffic agent's protocol machine (runtime/agent/traffic.py) driven directly, and its wire messages:
+it waits for and uses exactly the senders its tick names, ignores every other AV's message, keeps its
+belief while off the road, and takes lockstep ticks in order."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from itsobs_mesh.estimation.ci_diffusion import Belief, ci_diffusion_step
+from itsobs_mesh.runtime import codec
+from itsobs_mesh.runtime.agent.core import CoreConfig, Publish, PublishFinal
+from itsobs_mesh.runtime.agent.traffic import TrafficAgentCore, TrafficSetup
+from itsobs_mesh.runtime.fault_view import FaultTimeline
+from itsobs_mesh.runtime.keys import Keys
+from itsobs_mesh.scenario import load_scenario
+
+MERGE = Path(__file__).resolve().parents[2] / "deploy" / "scenarios" / "highway-merge.toml"
+STEPS = 5
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return TrafficSetup.from_scenario(load_scenario(MERGE))
+
+
+def _machine(setup, me="a0"):
+    core = TrafficAgentCore(setup, me, Keys("t"), FaultTimeline(), CoreConfig(), 0.0)
+    core.prepare()
+    for a in setup.av_ids:
+        core.on_alive("av", a, True, -1.0)
+    core.on_alive("world", "world", True, -1.0)
+    return core
+
+
+def _readings(setup, seed: int, frac: float = 0.5):
+    N, m, p = setup.shape
+    rng = np.random.default_rng(seed)
+    y = rng.normal(0, 50, (N, p))
+    y[rng.random(N) > frac] = np.nan
+    return y, np.full(N, 0.5)
+
+
+def _tick(setup, me, k, active=True, senders=(), seed=0):
+    if active:
+        y, s = _readings(setup, seed)
+        t = codec.TrafficTick(True, tuple(senders), y, s)
+    else:
+        t = codec.TrafficTick(False)
+    return codec.encode_sensor(codec.SensorReading(k, me, STEPS, None, 0.0, 0.0, -1, (), t))
+
+
+def _neighbour(setup, who, k, belief, seed):
+    y, s = _readings(setup, seed)
+    return codec.encode_belief_message(
+        codec.BeliefMessage(k, who, belief.info, belief.vec, belief.known, y, s, trace=belief.trace)
+    ), (y, s)
+
+
+def _published(actions):
+    return [a.message for a in actions if isinstance(a, (Publish, PublishFinal))]
+
+
+def test_uses_exactly_the_senders_its_tick_names(setup):
+    core = _machine(setup)
+    keys = core.keys
+    N = setup.shape[0]
+    start = Belief.initial(setup.model, N)
+    # a neighbour with some knowledge: one step of readings from the initial belief
+    y1, s1 = _readings(setup, 7, frac=1.0)
+    known = ci_diffusion_step(setup.model, start, [], y1[None], s1[None])
+    core.on_tick(keys.sensor("a0"), _tick(setup, "a0", 1, senders=("a1",), seed=1), 0.0)
+    out = core.poll(0.0)
+    mine = _published(out)
+    assert len(mine) == 1 and mine[0].step == 1  # its message of step 1 (its initial belief, its readings)
+    assert core.awaited() == (1, frozenset({"a1"}))  # it waits for a1 only
+    p1, (ya, sa) = _neighbour(setup, "a1", 1, known, 2)
+    p2, _ = _neighbour(setup, "a2", 1, known, 3)  # in range of nobody's tick: ignored, not decoded
+    core.on_message(keys.msg("a2"), p2, 0.0)
+    assert core.counters.unused == 1
+    core.on_message(keys.msg("a1"), p1, 0.0)
+    core.poll(0.0)
+    assert core.k == 1 and core.counters.decode_errors == 0
+    y0, s0 = _readings(setup, 1)
+    expect = ci_diffusion_step(setup.model, start, [known], np.stack([y0, ya]), np.stack([s0, sa]))
+    np.testing.assert_allclose(core.belief.info, expect.info, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(core.belief.vec, expect.vec, rtol=0, atol=1e-9)
+    assert core.heard_last == ("a1",) and core.missed_last == ()
+
+
+def test_off_the_road_it_keeps_its_belief_and_sends_its_last_posterior_once(setup):
+    core = _machine(setup)
+    keys = core.keys
+    core.on_tick(keys.sensor("a0"), _tick(setup, "a0", 1, seed=1), 0.0)
+    core.poll(0.0)
+    after1 = core.belief
+    sent = []
+    for k in (2, 3):  # off the road: no neighbours awaited, no step
+        core.on_tick(keys.sensor("a0"), _tick(setup, "a0", k, active=False), 0.0)
+        sent += _published(core.poll(0.0))
+    assert core.k == 3 and core.belief is after1
+    # the first idle tick carries the posterior of step 1 to the world; the second sends nothing
+    assert [m.step for m in sent] == [2]
+    np.testing.assert_array_equal(sent[0].info, after1.info)
+
+
+def test_lockstep_ticks_are_taken_in_order_and_the_final_is_sent(setup):
+    core = _machine(setup)
+    keys = core.keys
+    for k in range(1, STEPS + 1):  # queued before the machine runs: none is skipped
+        core.on_tick(keys.sensor("a0"), _tick(setup, "a0", k, active=k % 2 == 1, seed=k), 0.0)
+    out = core.poll(0.0)
+    assert core.k == STEPS and core.done and core.active_steps == 3
+    finals = [a.message for a in out if isinstance(a, PublishFinal)]
+    assert len(finals) == 1 and finals[0].step == STEPS + 1
+    assert core.counters.deadline_misses == 0
+
+
+def test_traffic_tick_and_snapshot_round_trip_and_reject_garbage(setup):
+    N, m, p = setup.shape
+    y, s = _readings(setup, 3)
+    r = codec.SensorReading(4, "a0", 9, None, 1.0, 0.0, 2, ("a3",), codec.TrafficTick(True, ("a1", "a2"), y, s))
+    back = codec.decode_sensor(codec.encode_sensor(r), av="a0", traffic=(N, p))
+    assert back.traffic.senders == ("a1", "a2") and back.skipped == ("a3",)
+    np.testing.assert_array_equal(np.isnan(back.traffic.readings), np.isnan(y))
+    np.testing.assert_array_equal(back.traffic.readings[~np.isnan(y)], y[~np.isnan(y)])
+    with pytest.raises(codec.CodecError, match="traffic.y"):
+        codec.decode_sensor(codec.encode_sensor(r), av="a0", traffic=(N + 1, p))
+    dup = codec.SensorReading(4, "a0", 9, None, 0.0, 0.0, -1, (), codec.TrafficTick(True, ("a1", "a1"), y, s))
+    with pytest.raises(codec.CodecError, match="distinct"):
+        codec.decode_sensor(codec.encode_sensor(dup), av="a0", traffic=(N, p))
+    n = 3
+    snap = codec.TrafficSnapshot(
+        5,
+        (("hv0", 1.0, 2.0, 4.5, 1.8),),
+        (("a0", "a1"),),
+        np.array([True, False, True]),
+        np.zeros((n, N), bool),
+        np.ones((n, N), bool),
+        np.full((n, N), np.inf),
+        np.full((n, N, 2), np.nan),
+        ("h1 entered the road",),
+    )
+    got = codec.decode_traffic_snapshot(codec.encode_traffic_snapshot(snap), avs=n, hdvs=N)
+    assert got.step == 5 and got.vehicles == snap.vehicles and got.delivered == snap.delivered
+    assert np.isinf(got.err).all() and got.active.tolist() == [True, False, True]
+    with pytest.raises(codec.CodecError, match="active"):
+        codec.decode_traffic_snapshot(codec.encode_traffic_snapshot(snap), avs=n + 1, hdvs=N)
+    # a belief message whose CI weight is not positive is refused
+    y1, s1 = _readings(setup, 7, frac=1.0)
+    b = ci_diffusion_step(setup.model, Belief.initial(setup.model, N), [], y1[None], s1[None])
+    assert b.known.all()
+    good = codec.BeliefMessage(1, "a1", b.info, b.vec, b.known, y, s)
+    back = codec.decode_belief_message(codec.encode_belief_message(good), sender="a1", hdvs=N, m=m, p=p)
+    np.testing.assert_allclose(back.trace, b.trace, rtol=1e-12)  # computed on encoding when not given
+    bad = codec.encode_belief_message(codec.BeliefMessage(1, "a1", b.info, b.vec, b.known, y, s, trace=np.zeros(N)))
+    with pytest.raises(codec.CodecError, match="trace"):
+        codec.decode_belief_message(bad, sender="a1", hdvs=N, m=m, p=p)
