@@ -110,6 +110,7 @@ class TrafficTick:
     active : i is on the road, alive and not paused: it takes step k (else it keeps its belief).
     senders : the AVs whose message of step k reaches i (the radio's deliveries under the faults in
         force), in scenario order; i uses exactly these and ignores every other message.
+    receivers : the AVs i's message of step k reaches (i puts it to each of them, ``av/<i>/to/<j>``).
     readings : (N, p) i's range readings of step k, NaN where it read no HDV (None when not active).
     sigma : (N,) their standard deviations (None when not active).
     """
@@ -118,6 +119,7 @@ class TrafficTick:
     senders: tuple[str, ...] = ()
     readings: np.ndarray | None = field(default=None, repr=False)
     sigma: np.ndarray | None = field(default=None, repr=False)
+    receivers: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -477,19 +479,20 @@ _SENSOR_FIELDS = frozenset({"k", "av", "n", "m", "at", "dl", "fs", "sk", "tr"})
 
 def _pack_traffic(t: TrafficTick) -> dict:
     if not t.active:
-        return {"a": False, "hs": list(t.senders), "y": None, "rd": None, "sg": None}
+        return {"a": False, "hs": list(t.senders), "rc": list(t.receivers), "y": None, "rd": None, "sg": None}
     y = np.asarray(t.readings, dtype=float)
     read = np.isfinite(y).all(axis=1)
     return {
         "a": True,
         "hs": list(t.senders),
+        "rc": list(t.receivers),
         "y": pack_array(np.where(read[:, None], y, 0.0)),  # absent readings travel as 0 with rd false
         "rd": [bool(x) for x in read],
         "sg": pack_array(t.sigma),
     }
 
 
-_TRAFFIC_FIELDS = frozenset({"a", "hs", "y", "rd", "sg"})
+_TRAFFIC_FIELDS = frozenset({"a", "hs", "rc", "y", "rd", "sg"})
 
 
 def _unpack_traffic(obj: Any, shape: tuple[int, int] | None) -> TrafficTick | None:
@@ -497,14 +500,15 @@ def _unpack_traffic(obj: Any, shape: tuple[int, int] | None) -> TrafficTick | No
         return None
     if not isinstance(obj, dict) or obj.keys() != _TRAFFIC_FIELDS:
         raise CodecError(f"traffic: expected fields {', '.join(sorted(_TRAFFIC_FIELDS))}")
-    active, hs = obj["a"], obj["hs"]
+    active, hs, rc = obj["a"], obj["hs"], obj["rc"]
     if type(active) is not bool:
         raise CodecError(f"traffic.a: expected true or false, got {active!r}")
-    if type(hs) is not list or not all(type(a) is str and a for a in hs) or len(set(hs)) != len(hs):
-        raise CodecError(f"traffic.hs: expected a list of distinct AV ids, got {hs!r}"[:200])
+    for name, ids in (("hs", hs), ("rc", rc)):
+        if type(ids) is not list or not all(type(a) is str and a for a in ids) or len(set(ids)) != len(ids):
+            raise CodecError(f"traffic.{name}: expected a list of distinct AV ids, got {ids!r}"[:200])
     if not active:
-        if obj["y"] is not None or obj["rd"] is not None or obj["sg"] is not None or hs:
-            raise CodecError("traffic: an inactive tick carries no readings and no senders")
+        if obj["y"] is not None or obj["rd"] is not None or obj["sg"] is not None or hs or rc:
+            raise CodecError("traffic: an inactive tick carries no readings, senders or receivers")
         return TrafficTick(False)
     N, p = shape if shape is not None else (None, None)
     y = _unpack_array(obj["y"], "traffic.y", (N, p))
@@ -512,7 +516,7 @@ def _unpack_traffic(obj: Any, shape: tuple[int, int] | None) -> TrafficTick | No
     sigma = _unpack_array(obj["sg"], "traffic.sg", (y.shape[0],))
     if np.any(sigma[read] <= 0):
         raise CodecError("traffic.sg: must be > 0 where a reading is sent")
-    return TrafficTick(True, tuple(hs), np.where(read[:, None], y, np.nan), sigma)
+    return TrafficTick(True, tuple(hs), np.where(read[:, None], y, np.nan), sigma, tuple(rc))
 
 
 def decode_sensor(

@@ -3,6 +3,7 @@
 ::
 
     itsobs/<run>/av/<id>/msg          one message per AV per step (estimate k-1, measurement k)
+    itsobs/<run>/av/<id>/to/<j>       moving traffic: the same message, to AV j in range (the only one j hears)
     itsobs/<run>/av/<id>/final        the AV's last posterior, once, after its last step
     itsobs/<run>/av/<id>/status       queryable: step, neighbours heard/missed, counters
     itsobs/<run>/world/sensor/<id>    AV <id>'s sensor reading of step k (also its step tick)
@@ -71,6 +72,10 @@ class Keys:
     # AVs
     def msg(self, av: str) -> str:
         return f"{self.prefix}/av/{check_id(av)}/msg"
+
+    def to(self, av: str, receiver: str) -> str:
+        """Moving traffic: AV ``av``'s message of a step put to one AV its radio reaches this step."""
+        return f"{self.prefix}/av/{check_id(av)}/to/{check_id(receiver)}"
 
     def final(self, av: str) -> str:
         return f"{self.prefix}/av/{check_id(av)}/final"

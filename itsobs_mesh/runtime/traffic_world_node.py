@@ -143,10 +143,20 @@ class TrafficWorldProcess(WorldProcess):
         self.active[k] = w.active_mask
         ids, now, seq, sigma = self.ids, time.time(), timeline.seq, self.tw.sigma
         skipped = self._skipped(k)
+        receivers: dict[int, list[int]] = {i: [] for i in range(len(ids))}
+        for i, js in w.senders.items():
+            for j in js:
+                receivers[j].append(i)
         sensors = {}
         for i, a in enumerate(ids):
             if w.active_mask[i]:
-                tick = codec.TrafficTick(True, tuple(ids[j] for j in w.senders[i]), w.readings[i], sigma[i])
+                tick = codec.TrafficTick(
+                    True,
+                    tuple(ids[j] for j in w.senders[i]),
+                    w.readings[i],
+                    sigma[i],
+                    tuple(ids[j] for j in sorted(receivers[i])),
+                )
             else:
                 tick = codec.TrafficTick(False)
             r = codec.SensorReading(k, a, self.steps, None, now, self.deadline_ms, seq, skipped, tick)

@@ -43,10 +43,10 @@ def _readings(setup, seed: int, frac: float = 0.5):
     return y, np.full(N, 0.5)
 
 
-def _tick(setup, me, k, active=True, senders=(), seed=0):
+def _tick(setup, me, k, active=True, senders=(), seed=0, receivers=()):
     if active:
         y, s = _readings(setup, seed)
-        t = codec.TrafficTick(True, tuple(senders), y, s)
+        t = codec.TrafficTick(True, tuple(senders), y, s, tuple(receivers))
     else:
         t = codec.TrafficTick(False)
     return codec.encode_sensor(codec.SensorReading(k, me, STEPS, None, 0.0, 0.0, -1, (), t))
@@ -71,16 +71,18 @@ def test_uses_exactly_the_senders_its_tick_names(setup):
     # a neighbour with some knowledge: one step of readings from the initial belief
     y1, s1 = _readings(setup, 7, frac=1.0)
     known = ci_diffusion_step(setup.model, start, [], y1[None], s1[None])
-    core.on_tick(keys.sensor("a0"), _tick(setup, "a0", 1, senders=("a1",), seed=1), 0.0)
+    core.on_tick(keys.sensor("a0"), _tick(setup, "a0", 1, senders=("a1",), seed=1, receivers=("a1", "a3")), 0.0)
     out = core.poll(0.0)
     mine = _published(out)
     assert len(mine) == 1 and mine[0].step == 1  # its message of step 1 (its initial belief, its readings)
+    assert [a.to for a in out if isinstance(a, Publish)] == [("a1", "a3")]  # put to the AVs in range
+    assert core.inbound_key("a1") == keys.to("a1", "a0")  # it hears only what others put to it
     assert core.awaited() == (1, frozenset({"a1"}))  # it waits for a1 only
     p1, (ya, sa) = _neighbour(setup, "a1", 1, known, 2)
     p2, _ = _neighbour(setup, "a2", 1, known, 3)  # in range of nobody's tick: ignored, not decoded
-    core.on_message(keys.msg("a2"), p2, 0.0)
+    core.on_message(keys.to("a2", "a0"), p2, 0.0)
     assert core.counters.unused == 1
-    core.on_message(keys.msg("a1"), p1, 0.0)
+    core.on_message(keys.to("a1", "a0"), p1, 0.0)
     core.poll(0.0)
     assert core.k == 1 and core.counters.decode_errors == 0
     y0, s0 = _readings(setup, 1)
@@ -121,9 +123,11 @@ def test_lockstep_ticks_are_taken_in_order_and_the_final_is_sent(setup):
 def test_traffic_tick_and_snapshot_round_trip_and_reject_garbage(setup):
     N, m, p = setup.shape
     y, s = _readings(setup, 3)
-    r = codec.SensorReading(4, "a0", 9, None, 1.0, 0.0, 2, ("a3",), codec.TrafficTick(True, ("a1", "a2"), y, s))
+    tick = codec.TrafficTick(True, ("a1", "a2"), y, s, ("a2", "a4"))
+    r = codec.SensorReading(4, "a0", 9, None, 1.0, 0.0, 2, ("a3",), tick)
     back = codec.decode_sensor(codec.encode_sensor(r), av="a0", traffic=(N, p))
-    assert back.traffic.senders == ("a1", "a2") and back.skipped == ("a3",)
+    assert back.traffic.senders == ("a1", "a2") and back.traffic.receivers == ("a2", "a4")
+    assert back.skipped == ("a3",)
     np.testing.assert_array_equal(np.isnan(back.traffic.readings), np.isnan(y))
     np.testing.assert_array_equal(back.traffic.readings[~np.isnan(y)], y[~np.isnan(y)])
     with pytest.raises(codec.CodecError, match="traffic.y"):

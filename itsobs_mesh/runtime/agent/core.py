@@ -73,6 +73,7 @@ class Publish:
     """Put this AV's message of a step on its ``av/<me>/msg`` key."""
 
     message: codec.AvMessage | codec.BeliefMessage  # a BeliefMessage on a moving-traffic run
+    to: tuple[str, ...] = ()  # moving traffic: also put to these AVs in range (``av/<me>/to/<j>``)
 
 
 @dataclass(frozen=True)
@@ -242,7 +243,7 @@ class AgentCore:
         self._index = {a: j for j, a in enumerate(self.ids)}
         self.deadline_ms_nominal = setup.dt * 1000.0
         self._init_observer(setup)
-        self._sender_of = {keys.msg(j): j for j in self.in_nbrs}
+        self._sender_of = {self.inbound_key(j): j for j in self.in_nbrs}
         self.counters = Counters()
         self.isolations: list[tuple[int, str]] = []  # (step, neighbour this AV isolated from then on)
         self.suspicions: list[tuple[int, str]] = []  # (step, neighbour past the threshold, not isolable)
@@ -278,6 +279,10 @@ class AgentCore:
         self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", False))
         self.inbox = Inbox(me, self.dim)
         self.est = np.zeros(self.dim) if setup.initial is None else setup.initial.copy()  # x̂_{me,k|k}
+
+    def inbound_key(self, j: str) -> str:
+        """The key in-neighbour j's messages to this AV come on."""
+        return self.keys.msg(j)
 
     # ------------------------------------------------------------------ events
     def on_tick(self, key: str, payload: bytes, now: float) -> None:

@@ -65,7 +65,8 @@ class AgentNode:
         # the wake filter: the keys of the messages the machine's current wait still needs, and its step
         self._await_step: int | None = None
         self._awaited: set[str] | None = None
-        self._key_of = {j: self.keys.msg(j) for j in core.in_nbrs}
+        self._key_of = {j: core.inbound_key(j) for j in core.in_nbrs}
+        self._pubs_to: dict[str, object] = {}  # moving traffic: a publisher per AV in range it put to
 
     # ------------------------------------------------------------------ Zenoh's threads
     def _post(self, fn, *args, wake: bool = True) -> None:
@@ -116,11 +117,20 @@ class AgentNode:
     def _perform(self, actions, pub) -> None:
         for a in actions:
             if type(a) is Publish:
-                pub.put(_encoded(a.message))
+                payload = _encoded(a.message)
+                pub.put(payload)
+                for j in a.to:
+                    self._pub_to(j).put(payload)
             elif type(a) is PublishFinal:
                 put_reliably(self.session, self.keys.final(self.core.me), _encoded(a.message))
             elif type(a) is Log:
                 log.log(a.level, "%s", a.text)
+
+    def _pub_to(self, j: str):
+        p = self._pubs_to.get(j)
+        if p is None:
+            p = self._pubs_to[j] = self.session.declare_publisher(self.keys.to(self.core.me, j))
+        return p
 
     def run(self) -> None:
         """Declare, run the machine until it stops, undeclare."""
@@ -130,7 +140,7 @@ class AgentNode:
             session.declare_subscriber(keys.sensor(core.me), on_network_thread(self._on_sensor)),
             session.declare_subscriber(keys.all_ctl, self._on_ctl),
         ]
-        subs += [session.declare_subscriber(keys.msg(j), on_network_thread(self._on_msg)) for j in core.in_nbrs]
+        subs += [session.declare_subscriber(self._key_of[j], on_network_thread(self._on_msg)) for j in core.in_nbrs]
         pub = session.declare_publisher(keys.msg(core.me))
         queryable = session.declare_queryable(keys.status(core.me), self._on_status)
         live = Liveliness(session, keys, self._on_alive)
@@ -142,6 +152,8 @@ class AgentNode:
             live.close()
             queryable.undeclare()
             pub.undeclare()
+            for p in self._pubs_to.values():
+                p.undeclare()
             for s in subs:
                 s.undeclare()
 

@@ -110,6 +110,10 @@ class TrafficAgentCore(AgentCore):
                 return
         super().on_message(key, payload, now)
 
+    def inbound_key(self, j: str) -> str:
+        """Only the messages j puts to this AV (when its radio reaches it), not j's to the world."""
+        return self.keys.to(j, self.me)
+
     def _observer_status(self) -> dict:
         return {"certificate": None, "gate_flags": {}, "active_steps": self.active_steps}
 
@@ -142,8 +146,8 @@ class TrafficAgentCore(AgentCore):
     def _begin_wait(self, now: float, out: list[Action]) -> None:
         st = self._step
         r = st.reading
-        if r.traffic.active or self._stepped:
-            out.append(Publish(self._message(r)))
+        if r.traffic.active or self._stepped:  # to the world, and to every AV in range
+            out.append(Publish(self._message(r), to=r.traffic.receivers))
             self.counters.published += 1
         wait = self._realtime_wait(r) if r.deadline_ms > 0 else self.config.stall_timeout
         st.deadline = st.t_tick + wait
