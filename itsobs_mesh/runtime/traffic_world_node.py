@@ -78,20 +78,18 @@ class TrafficWorldProcess(WorldProcess):
         i = self.idx[av]
         if leaf == "final":
             with self.cond:
-                if not self.finals_open:
-                    reason = "a final before the run's last tick"
-                elif av in self.finals:
-                    return  # a final is scored once
-                else:
-                    self.finals.add(av)
-                    self.cond.notify_all()
-                    reason = ""
-            if reason:
-                self._bad(key, reason)
+                early, again = not self.finals_open, av in self.finals
+            if early:
+                self._bad(key, "a final before the run's last tick")
                 return
-        self._score(i, s - 1, b)
-        if leaf == "final":
+            if again:
+                return  # a final is scored once
+            self._score(i, s - 1, b)
+            with self.cond:  # scored before it counts as in: the last snapshots follow the finals
+                self.finals.add(av)
+                self.cond.notify_all()
             return
+        self._score(i, s - 1, b)
         with self.cond:
             self.per_step_msgs[s] += 1
             self.latest[av] = max(self.latest[av], s)
@@ -193,9 +191,10 @@ class TrafficWorldProcess(WorldProcess):
             log.debug("world: snapshot of step %d not sent: %s", k, exc)
 
     def _waiting(self, k: int) -> list[str]:
-        """The lockstep barrier waits only for the AVs that take step k."""
-        active = self.active[k]
-        return [a for a in super()._waiting(k) if active[self.idx[a]]]
+        """The lockstep barrier waits only for the AVs that take step k, or took step k−1 (their message of k
+        carries that posterior: an AV that just left the road, say)."""
+        sends = self.active[k] | self.active[k - 1]
+        return [a for a in super()._waiting(k) if sends[self.idx[a]]]
 
     def _collect_finals(self, timeout: float = 5.0) -> None:
         """After the last step, every AV that took it sends its final (an idle one's is not waited for)."""
