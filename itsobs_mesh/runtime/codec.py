@@ -11,7 +11,9 @@ Message types (all frozen dataclasses):
 
 * :class:`AvMessage` — AV j's one message of step k: x̂_{j,k-1|k-1} and, if it senses, (y_{j,k}, C_j, R_j)
   (a *fresh* one — an AV restarting from its neighbours' estimates — carries no x̂_{j,k-1|k-1}).
-* :class:`SensorReading` — the world's step-k tick to AV j, with its measurement when it senses.
+* :class:`SensorReading` — the world's step-k tick to AV j, with its measurement when it senses (on a
+  moving-traffic run, a :class:`TrafficTick`: whether j is on the road, which arcs deliver to it, its
+  range readings).
 * :class:`Truth` — the world's x_k (for the recorder; AVs never subscribe to it).
 * :class:`Progress` — the world's progress report (step, live AVs, worst MSE so far).
 * :class:`Control` — a run-control or fault command on ``ctl/`` (a command name and plain arguments).
@@ -31,8 +33,9 @@ import numpy as np
 from itsobs_mesh.estimation.observer import Measurement
 
 # 2: a sensor reading names the AVs the world went on without at the step before; 3: an AV message says
-# when it carries no estimate of the step before (``AvMessage.fresh``)
-SCHEMA_VERSION = 3
+# when it carries no estimate of the step before (``AvMessage.fresh``); 4: a sensor reading of a
+# moving-traffic run carries a :class:`TrafficTick`
+SCHEMA_VERSION = 4
 MAX_PAYLOAD = 8 * 1024 * 1024  # bytes; a bigger payload is rejected before unpacking
 _F8 = np.dtype("<f8")
 _DTYPES = {"<f8": _F8}
@@ -95,6 +98,28 @@ class SensorReading:
     # lockstep: the AVs whose message of the previous step the world went on without (paused, cut off,
     # joined after that step's tick, given up on): their neighbours stop waiting for it too
     skipped: tuple[str, ...] = ()
+    traffic: "TrafficTick | None" = field(default=None, repr=False)  # moving traffic only
+
+
+@dataclass(frozen=True)
+class TrafficTick:
+    """What the world tells AV i at step k of a moving-traffic run (docs/design.md §9).
+
+    Attributes
+    ----------
+    active : i is on the road, alive and not paused: it takes step k (else it keeps its belief).
+    senders : the AVs whose message of step k reaches i (the radio's deliveries under the faults in
+        force), in scenario order; i uses exactly these and ignores every other message.
+    receivers : the AVs i's message of step k reaches (i puts it to each of them, ``av/<i>/to/<j>``).
+    readings : (N, p) i's range readings of step k, NaN where it read no HDV (None when not active).
+    sigma : (N,) their standard deviations (None when not active).
+    """
+
+    active: bool
+    senders: tuple[str, ...] = ()
+    readings: np.ndarray | None = field(default=None, repr=False)
+    sigma: np.ndarray | None = field(default=None, repr=False)
+    receivers: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -396,8 +421,13 @@ def _av_prefix() -> bytes:
 _AV_PREFIX = _av_prefix()
 
 
+def _belief_prefix() -> bytes:
+    head = msgpack.packb({"v": SCHEMA_VERSION, "t": "ci", "k": 0, **{f: None for f in sorted(_BELIEF_FIELDS - {"k"})}})
+    return head[: head.index(msgpack.packb("k")) + 2]
+
+
 def peek_av_step(payload: bytes) -> int | None:
-    """The step of an AV message laid out as ``encode_av_message`` lays it out (msgpack leaves the order
+    """The step of an AV message (or a BeliefMessage) laid out as ``encode_av_message`` lays it out (msgpack leaves the order
     of a map to its encoder: ours starts with ``v``, ``t``, ``k``), read from its first bytes; None for
     any other layout.  A look for filing the message, not a check: ``decode_av_message`` still checks
     everything, the step included.
@@ -408,8 +438,11 @@ def peek_av_step(payload: bytes) -> int | None:
     Measured with both agents in the same run (``benchmarks/bench_agent_ab.py``'s method, highway-32
     lockstep): 0.973, 0.936, 0.992, 0.954 of the CPU per step of an agent decoding in its callbacks
     (the same code on both sides: 0.96–1.02)."""
-    n = len(_AV_PREFIX)
-    if type(payload) is not bytes or not payload.startswith(_AV_PREFIX) or len(payload) < n + 5:
+    if type(payload) is not bytes:
+        return None
+    prefix = _AV_PREFIX if payload.startswith(_AV_PREFIX) else _BELIEF_PREFIX  # a moving-traffic BeliefMessage
+    n = len(prefix)
+    if not payload.startswith(prefix) or len(payload) < n + 5:
         return None
     t = payload[n]
     if t < 0x80:  # positive fixint
@@ -436,16 +469,65 @@ def encode_sensor(r: SensorReading) -> bytes:
             "dl": float(r.deadline_ms),
             "fs": int(r.fault_seq),
             "sk": list(r.skipped),
+            "tr": None if r.traffic is None else _pack_traffic(r.traffic),
         },
     )
 
 
-_SENSOR_FIELDS = frozenset({"k", "av", "n", "m", "at", "dl", "fs", "sk"})
+_SENSOR_FIELDS = frozenset({"k", "av", "n", "m", "at", "dl", "fs", "sk", "tr"})
+
+
+def _pack_traffic(t: TrafficTick) -> dict:
+    if not t.active:
+        return {"a": False, "hs": list(t.senders), "rc": list(t.receivers), "y": None, "rd": None, "sg": None}
+    y = np.asarray(t.readings, dtype=float)
+    read = np.isfinite(y).all(axis=1)
+    return {
+        "a": True,
+        "hs": list(t.senders),
+        "rc": list(t.receivers),
+        "y": pack_array(np.where(read[:, None], y, 0.0)),  # absent readings travel as 0 with rd false
+        "rd": [bool(x) for x in read],
+        "sg": pack_array(t.sigma),
+    }
+
+
+_TRAFFIC_FIELDS = frozenset({"a", "hs", "rc", "y", "rd", "sg"})
+
+
+def _unpack_traffic(obj: Any, shape: tuple[int, int] | None) -> TrafficTick | None:
+    if obj is None:
+        return None
+    if not isinstance(obj, dict) or obj.keys() != _TRAFFIC_FIELDS:
+        raise CodecError(f"traffic: expected fields {', '.join(sorted(_TRAFFIC_FIELDS))}")
+    active, hs, rc = obj["a"], obj["hs"], obj["rc"]
+    if type(active) is not bool:
+        raise CodecError(f"traffic.a: expected true or false, got {active!r}")
+    for name, ids in (("hs", hs), ("rc", rc)):
+        if type(ids) is not list or not all(type(a) is str and a for a in ids) or len(set(ids)) != len(ids):
+            raise CodecError(f"traffic.{name}: expected a list of distinct AV ids, got {ids!r}"[:200])
+    if not active:
+        if obj["y"] is not None or obj["rd"] is not None or obj["sg"] is not None or hs or rc:
+            raise CodecError("traffic: an inactive tick carries no readings, senders or receivers")
+        return TrafficTick(False)
+    N, p = shape if shape is not None else (None, None)
+    y = _unpack_array(obj["y"], "traffic.y", (N, p))
+    read = _bools(obj, "rd", y.shape[0])
+    sigma = _unpack_array(obj["sg"], "traffic.sg", (y.shape[0],))
+    if np.any(sigma[read] <= 0):
+        raise CodecError("traffic.sg: must be > 0 where a reading is sent")
+    return TrafficTick(True, tuple(hs), np.where(read[:, None], y, np.nan), sigma, tuple(rc))
 
 
 def decode_sensor(
-    payload: bytes, *, av: str | None = None, dim: int | None = None, cache: MatrixCache | None = None
+    payload: bytes,
+    *,
+    av: str | None = None,
+    dim: int | None = None,
+    cache: MatrixCache | None = None,
+    traffic: tuple[int, int] | None = None,
 ) -> SensorReading:
+    """Decode and validate a tick; ``traffic`` = (N, p), the readings' shape of a moving-traffic run."""
     o = _unpack(payload, "sensor", _SENSOR_FIELDS)
     who = _str(o, "av")
     if av is not None and who != av:
@@ -468,6 +550,7 @@ def decode_sensor(
         dl,
         _int(o, "fs", -1),
         tuple(sk),
+        _unpack_traffic(o["tr"], traffic),
     )
 
 
@@ -537,7 +620,10 @@ class BeliefMessage:
 
     Its posterior of k−1 in information form (``info`` (N, m, m), ``vec`` (N, m), ``known`` (N,)),
     and its range readings of step k: ``readings`` (N, p), NaN where it read no HDV, with their
-    ``sigma`` (N,).  Exactly what ``estimation/ci_diffusion.ci_diffusion_step`` takes of a neighbour.
+    ``sigma`` (N,).  Exactly what ``estimation/ci_diffusion.ci_diffusion_step`` takes of a neighbour:
+    with ``trace`` (N,), tr P of each block it knows (NaN elsewhere) — the sender's CI weight, computed
+    once by the sender (``Belief.trace``) instead of by every receiver from Ω (None: computed on encoding).
+    A decoded message has the attributes of a ``Belief`` that fusion reads (info, vec, known, trace).
     """
 
     step: int
@@ -548,14 +634,21 @@ class BeliefMessage:
     readings: np.ndarray = field(repr=False)
     sigma: np.ndarray = field(repr=False)
     sent_at: float = 0.0
+    trace: np.ndarray | None = field(default=None, repr=False)
 
 
-_BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at"})
+_BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at", "tr"})
+_BELIEF_PREFIX = _belief_prefix()
 
 
 def encode_belief_message(m: BeliefMessage) -> bytes:
     y = np.asarray(m.readings, dtype=float)
     read = np.isfinite(y).all(axis=1)
+    known = np.asarray(m.known, dtype=bool)
+    trace = m.trace
+    if trace is None:
+        trace = np.full(known.shape, np.nan)
+        trace[known] = np.trace(np.linalg.inv(m.info[known]), axis1=1, axis2=2)
     return _pack(
         "ci",
         {
@@ -568,6 +661,7 @@ def encode_belief_message(m: BeliefMessage) -> bytes:
             "rd": [bool(x) for x in read],
             "sg": pack_array(m.sigma),
             "at": float(m.sent_at),
+            "tr": pack_array(np.where(known, trace, 0.0)),  # unknown blocks travel as 0
         },
     )
 
@@ -601,7 +695,8 @@ def decode_belief_message(
     y = _unpack_array(o["y"], "readings", (N, p))
     read = _bools(o, "rd", N)
     sigma = _unpack_array(o["sg"], "sigma", (N,))
-    if not np.allclose(info, np.swapaxes(info, 1, 2), rtol=1e-9, atol=1e-9 * (1.0 + np.abs(info).max(initial=0.0))):
+    scale = 1.0 + np.abs(info).max(initial=0.0)
+    if np.abs(info - np.swapaxes(info, 1, 2)).max(initial=0.0) > 2e-9 * scale:  # np.allclose's bound, at most
         raise CodecError("info: not symmetric")
     if known.any():
         try:
@@ -610,5 +705,121 @@ def decode_belief_message(
             raise CodecError("info: not positive definite on a block it says it knows") from None
     if np.any(sigma[read] <= 0):
         raise CodecError("sigma: must be > 0 where a reading is sent")
+    trace = _unpack_array(o["tr"], "trace", (N,))
+    if np.any(trace[known] <= 0):
+        raise CodecError("trace: must be > 0 on every block it says it knows")
     readings = np.where(read[:, None], y, np.nan)
-    return BeliefMessage(step, who, info, vec, known, readings, sigma, _float(o, "at"))
+    return BeliefMessage(step, who, info, vec, known, readings, sigma, _float(o, "at"), np.where(known, trace, np.nan))
+
+
+# TrafficSnapshot (moving traffic, for the recorder) -------------------------------------
+
+
+@dataclass(frozen=True)
+class TrafficSnapshot:
+    """What the recorder draws of step k of a moving-traffic run, from the world (``world/truth``).
+
+    Attributes
+    ----------
+    step : k.
+    vehicles : every vehicle on the road, (SUMO id, x, y, length, width).
+    delivered : the arcs (u, v) whose message of k was delivered.
+    active : (n,) bool, the AVs that took step k.
+    reads : (n, N) bool, who read whom at k;  ``trackable`` (n, N) bool.
+    err : (n, N) position errors of the AVs' posteriors of k (NaN: not scored, inf: no estimate).
+    estimates : (n, N, 2) their position estimates (NaN where none).
+    events : the step's events (road entries, blind alarms).
+    """
+
+    step: int
+    vehicles: tuple[tuple[str, float, float, float, float], ...]
+    delivered: tuple[tuple[str, str], ...]
+    active: np.ndarray = field(repr=False)
+    reads: np.ndarray = field(repr=False)
+    trackable: np.ndarray = field(repr=False)
+    err: np.ndarray = field(repr=False)
+    estimates: np.ndarray = field(repr=False)
+    events: tuple[str, ...] = ()
+
+
+_SNAPSHOT_FIELDS = frozenset({"k", "veh", "dl", "act", "rd", "tk", "err", "est", "ev"})
+
+
+def _raw(a: np.ndarray, dtype: str) -> dict:
+    a = np.ascontiguousarray(a, dtype=dtype)
+    return {"d": dtype, "s": list(a.shape), "b": a.tobytes()}
+
+
+def _from_raw(obj: Any, what: str, dtype: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """An array of ``dtype`` ('|b1' or '<f8', NaN and inf allowed) of ``shape`` (None: any length)."""
+    if not isinstance(obj, dict) or set(obj) != {"d", "s", "b"} or obj["d"] != dtype:
+        raise CodecError(f"{what}: not a {dtype} array record")
+    s, b = obj["s"], obj["b"]
+    if not isinstance(s, list) or len(s) != len(shape) or not all(type(d) is int and d >= 0 for d in s):
+        raise CodecError(f"{what}: bad shape {s!r}")
+    if any(e is not None and e != d for e, d in zip(shape, s)):
+        raise CodecError(f"{what}: shape {tuple(s)} != expected {shape}")
+    dt = np.dtype(dtype)
+    if not isinstance(b, bytes) or len(b) != math.prod(s) * dt.itemsize:
+        raise CodecError(f"{what}: its bytes do not fit shape {tuple(s)}")
+    a = np.frombuffer(b, dtype=dt).reshape(s)
+    if dtype == "|b1" and not np.isin(np.frombuffer(b, dtype=np.uint8), (0, 1)).all():
+        raise CodecError(f"{what}: not booleans")
+    if dtype == "<f8" and np.isneginf(a).any():
+        raise CodecError(f"{what}: contains -inf")
+    return a
+
+
+def encode_traffic_snapshot(s: TrafficSnapshot) -> bytes:
+    return _pack(
+        "tf",
+        {
+            "k": s.step,
+            "veh": [[v[0], float(v[1]), float(v[2]), float(v[3]), float(v[4])] for v in s.vehicles],
+            "dl": [list(a) for a in s.delivered],
+            "act": _raw(s.active, "|b1"),
+            "rd": _raw(s.reads, "|b1"),
+            "tk": _raw(s.trackable, "|b1"),
+            "err": _raw(s.err, "<f8"),
+            "est": _raw(s.estimates, "<f8"),
+            "ev": list(s.events),
+        },
+    )
+
+
+def decode_traffic_snapshot(payload: bytes, *, avs: int | None = None, hdvs: int | None = None) -> TrafficSnapshot:
+    """Decode and validate a :class:`TrafficSnapshot` of ``avs`` AVs and ``hdvs`` HDVs."""
+    o = _unpack(payload, "tf", _SNAPSHOT_FIELDS)
+    veh = o["veh"]
+    ok = isinstance(veh, list) and all(
+        isinstance(v, list)
+        and len(v) == 5
+        and isinstance(v[0], str)
+        and all(isinstance(x, float) and math.isfinite(x) for x in v[1:])
+        for v in veh
+    )
+    if not ok:
+        raise CodecError("vehicles: expected [[sumo id, x, y, length, width], ...]")
+    dl = o["dl"]
+    if not isinstance(dl, list) or not all(
+        isinstance(a, list) and len(a) == 2 and all(type(x) is str for x in a) for a in dl
+    ):
+        raise CodecError("delivered: expected [[u, v], ...]")
+    ev = o["ev"]
+    if not isinstance(ev, list) or not all(type(e) is str for e in ev):
+        raise CodecError("events: expected a list of strings")
+    act = _from_raw(o["act"], "active", "|b1", (avs,))
+    n = act.shape[0]
+    reads = _from_raw(o["rd"], "reads", "|b1", (n, hdvs))
+    N = reads.shape[1]
+    return TrafficSnapshot(
+        _int(o, "k", 1),
+        tuple((v[0], v[1], v[2], v[3], v[4]) for v in veh),
+        tuple((a[0], a[1]) for a in dl),
+        act,
+        reads,
+        _from_raw(o["tk"], "trackable", "|b1", (n, N)),
+        _from_raw(o["err"], "err", "<f8", (n, N)),
+        _from_raw(o["est"], "estimates", "<f8", (n, N, 2)),
+        tuple(ev),
+    )

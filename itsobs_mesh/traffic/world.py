@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from itsobs_mesh.delivery import DeliveryRule
 from itsobs_mesh.faults import FaultState
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario, ScenarioError
@@ -42,7 +43,7 @@ class WorldStep:
 class TrafficWorld:
     """Steps a ``[traffic] kind = "sumo"`` scenario's world; a context manager (it holds SUMO)."""
 
-    def __init__(self, scenario: Scenario, seed: int):
+    def __init__(self, scenario: Scenario, seed: int, *, defer_redundancy: bool = False):
         self.scenario, self.seed = scenario, seed
         self.av_ids, self.hdv_ids = scenario.av_ids, scenario.hdv_ids
         n, N = len(self.av_ids), len(self.hdv_ids)
@@ -68,17 +69,31 @@ class TrafficWorld:
             alarm_after=int(round(scenario.traffic.alarm_after / dt)),
         )
         self.red = Redundancy(self.av_ids, self.hdv_ids)
+        # a realtime world process has no time for κ at every tick: it keeps the inputs and computes the
+        # same Redundancy after the run (redundancy()); WorldStep.kappa is then (0, 0)
+        self.defer_redundancy = defer_redundancy
+        self._red_inputs: list[tuple[frozenset, frozenset, np.ndarray]] = []
         self.noise = SensorNoise(seed, (n, N, self.p))
         self.state = FaultState()
         self.events: list[tuple[int, str]] = []
         self.gone: set[str] = set()
         self.src = SumoSource(scenario, seed)
+        self.index = {a: i for i, a in enumerate(self.av_ids)}
         self.k = 0
+        self._first = 0
+        self._snap: TrafficStep | None = None
+        self._noise: np.ndarray | None = None
 
-    def step(self) -> WorldStep:
+    def step(self, faults: DeliveryRule | None = None) -> WorldStep:
+        """The next step: :meth:`advance` then :meth:`resolve` (``faults``: see there)."""
+        self.advance()
+        return self.resolve(faults)
+
+    def advance(self) -> TrafficStep:
+        """The fault-independent half of the next step: the scenario's own fault schedule, SUMO's step (its
+        road events) and the step's sensor noise.  A world process does it ahead, while the AVs work."""
         k = self.k = self.k + 1
-        sc, av_ids = self.scenario, self.av_ids
-        first = len(self.events)
+        self._first = len(self.events)
         for f in self.schedule.get(k, []):
             self.state = self.state.apply(f, self.base)
             self.events.append((k, f.describe()))
@@ -87,32 +102,55 @@ class TrafficWorld:
             self.events.append((k, f"{name} entered the road"))
         for name in snap.left:
             self.events.append((k, f"{name} left the road"))
-            if name in av_ids:
+            if name in self.av_ids:
                 self.gone.add(name)  # an AV that leaves is handled like a kill
-        state = self.state
+        self._snap, self._noise = snap, self.noise.draw()
+        return snap
+
+    def resolve(self, faults: DeliveryRule | None = None) -> WorldStep:
+        """The rest of the step :meth:`advance` began: who is active, which arcs deliver, what every AV
+        reads, trackability and κ.  ``faults``: the fault state in force at this step (a world process's
+        view of the run's faults, ``runtime/fault_view.ArcFaults``: its ``silent`` AVs are dead or
+        paused); None: the scenario's own schedule, as ``simulate`` applies it."""
+        k, snap = self.k, self._snap
+        sc, av_ids = self.scenario, self.av_ids
+        if faults is None:
+            state, silent = self.state, self.state.dead | self.state.paused
+        else:
+            state, silent = faults, faults.silent
         on_road = set(snap.av_position) - self.gone
-        alive_names = frozenset(a for a in on_road if a not in state.dead)
-        active = frozenset(a for a in alive_names if a not in state.paused)
+        # a silent (dead or paused) AV's radio and sensors are off: no arc of it delivers, it reads nothing
+        active = frozenset(a for a in on_road if a not in silent)
         active_mask = np.array([a in active for a in av_ids])
-        positions = {a: snap.av_position[a] for a in alive_names}
+        positions = {a: snap.av_position[a] for a in active}
         in_range = arcs_in_range(positions, sc.radio, self.allowed)
-        existing = {a: d for a, d in in_range.items() if not state.arc_blocked(a)}
-        delivered = frozenset(
-            a
-            for a in delivering_arcs(existing, sc.radio, self.seed, k)
-            if a[0] in active and a[1] in active and state.delivered(a, k, self.seed, self.deadline_ms)
+        # positions hold only the active AVs: every arc is between active ones; with no arc fault in force
+        # (the common case) the delivery rule passes every arc, and is not asked arc by arc
+        arc_faults = bool(state.down or state.partitions or state.loss or state.delay_ms)
+        existing = {a: d for a, d in in_range.items() if not state.arc_blocked(a)} if arc_faults else in_range
+        radio = delivering_arcs(existing, sc.radio, self.seed, k)
+        delivered = (
+            frozenset(a for a in radio if state.delivered(a, k, self.seed, self.deadline_ms)) if arc_faults else radio
         )
         hdv_pos = snap.hdv_position(tuple(self.pos_idx))
         reads = sensed(self.plan, positions, hdv_pos, snap.hdv_present) & active_mask[:, None]
-        Y = readings(self.plan, snap.hdv_truth, reads, self.noise.draw())
+        Y = readings(self.plan, snap.hdv_truth, reads, self._noise)
         trackable, raised, cleared = self.track.update(k, delivered, reads, active_mask, snap.hdv_present)
         self.events.extend((k, f"alarm: {a.describe()}") for a in raised)
         self.events.extend((k, f"alarm cleared: {a.av} sees {a.hdv} again") for a in cleared)
-        live_existing = frozenset(a for a in existing if a[0] in active and a[1] in active)
-        kappa = self.red.update(live_existing, active, reads)
+        live_existing = frozenset(existing)
+        if self.defer_redundancy:
+            last = self._red_inputs[-1] if self._red_inputs else None
+            if last is not None and last[0] == live_existing:
+                live_existing = last[0]  # one object per topology: the kept inputs stay small
+            self._red_inputs.append((live_existing, active, reads))
+            kappa = (0, 0)
+        else:
+            kappa = self.red.update(live_existing, active, reads)
         senders: dict[int, list[int]] = {i: [] for i in range(len(av_ids))}
+        index = self.index
         for u, v in delivered:
-            senders[av_ids.index(v)].append(av_ids.index(u))
+            senders[index[v]].append(index[u])
         for js in senders.values():
             js.sort()
         return WorldStep(
@@ -127,8 +165,15 @@ class TrafficWorld:
             Y,
             trackable,
             kappa,
-            tuple(e for _, e in self.events[first:]),
+            tuple(e for _, e in self.events[self._first :]),
         )
+
+    def redundancy(self) -> Redundancy:
+        """The run's Redundancy so far (with ``defer_redundancy``, computed now from the kept inputs)."""
+        for args in self._red_inputs:
+            self.red.update(*args)
+        self._red_inputs.clear()
+        return self.red
 
     def close(self) -> None:
         self.src.close()
