@@ -26,6 +26,19 @@ def add_json(p: argparse.ArgumentParser, what: str = "print one JSON object inst
     p.add_argument("--json", action="store_true", help=what)
 
 
+def add_isolate(p: argparse.ArgumentParser) -> None:
+    """``--no-isolate`` (and ``--isolate``, the default, accepted): every AV's liar detector (estimation/liars.py)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--no-isolate",
+        dest="isolate",
+        action="store_false",
+        help="run without the AVs' liar detector (estimation/liars.py; on by default)",
+    )
+    g.add_argument("--isolate", dest="isolate", action="store_true", help="the default: every AV's liar detector")
+    p.set_defaults(isolate=True)
+
+
 def add_steps_seed(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, metavar="N", help="number of steps (default: the scenario's)")
     p.add_argument("--seed", type=int, metavar="S", help="seed of the world's randomness (default: the scenario's)")

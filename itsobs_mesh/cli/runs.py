@@ -11,6 +11,7 @@ import argparse
 import sys
 
 from itsobs_mesh.cli.options import (
+    add_isolate,
     add_json,
     add_scenario,
     add_steps_seed,
@@ -73,7 +74,7 @@ def add_run(sub) -> None:
         "--join-timeout", type=float, default=60.0, metavar="S", help="seconds for every process to join (default 60)"
     )
     add_json(p)
-    p.add_argument("--isolate", action="store_true", help="every AV runs its liar detector (estimation/liars.py)")
+    add_isolate(p)
     p.set_defaults(func=run_run)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from typing import TYPE_CHECKING
 
-from itsobs_mesh.cli.options import add_json, add_scenario, add_steps_seed, scenario_of
+from itsobs_mesh.cli.options import add_isolate, add_json, add_scenario, add_steps_seed, scenario_of
 from itsobs_mesh.cli.output import CliError, fmt, print_json, print_story
 from itsobs_mesh.cli.progress import progress_for
 
@@ -45,7 +45,7 @@ def add_simulate(sub) -> None:
     p.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording of the run")
     p.add_argument("--baselines", action="store_true", help="traffic scenarios: also central, local and paper")
     p.add_argument("--no-gate", action="store_true", help="run without the neighbour gate (estimation/gate.py)")
-    p.add_argument("--isolate", action="store_true", help="run each AV's liar detector (estimation/liars.py)")
+    add_isolate(p)
     add_json(p)
     p.set_defaults(func=run_simulate)
 

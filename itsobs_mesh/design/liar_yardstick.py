@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from itsobs_mesh.analysis.decomposition import hdv_blocks
 from itsobs_mesh.design.covariance import steady_state
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario
@@ -55,3 +56,87 @@ def initial_transient_steps(scenario: Scenario, design: "Design") -> int:
     steady = float(steady_state(scenario, design).mse.min())
     k = transient_steps(design.spectral_radius, initial_error_ms(scenario), steady, tol=SETTLE_TOL)
     return int(k) if np.isfinite(k) else 0
+
+
+class ErrorDynamics:
+    """Per HDV block the error dynamics of the design on a network: the alive AVs' indices, Φ and the noise Σ
+    (``design/covariance.py``: e_k = Φ e_{k−1} + ζ_k, cov ζ = Σ), for the liar detector's forecast of the
+    error covariance step by step (``estimation/liars.DisagreementForecast``).  Picklable (an agent gets it
+    with its ``ObserverParams``); one network's dynamics are built once and kept (``MAX_CACHED``)."""
+
+    MAX_CACHED = 64
+
+    def __init__(self, scenario: Scenario, design: "Design"):
+        self.scenario, self.design = scenario, design
+        self.av_ids = scenario.av_ids
+        self._base = Network.from_scenario(scenario)
+        self._cache: dict = {}
+
+    def __getstate__(self) -> dict:
+        return {"scenario": self.scenario, "design": self.design}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["scenario"], state["design"])
+
+    def of(
+        self, silent: frozenset, blocked: frozenset, restarted: frozenset = frozenset()
+    ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]:
+        """(alive AV indices, Φ, Σ) per HDV on the nominal network without the ``silent`` AVs and the
+        ``blocked`` arcs, the weights renormalised over what survives (as the AVs do); an AV that
+        ``restarted`` at this step has no estimate of its own: its row mixes only what it heard."""
+        key = (silent, blocked, restarted)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        from itsobs_mesh.design.certificate import alive_index, block_closed_loop
+        from itsobs_mesh.design.covariance import block_noise
+
+        b = self._base
+        net = Network(b.av_ids, frozenset(a for a in b.arcs if a not in blocked), b.alive - silent)
+        rows = [self.av_ids.index(a) for a in restarted if a in self.av_ids]
+        out = []
+        for h, bl in enumerate(hdv_blocks(self.scenario, self.design.weights, net)):
+            if rows:
+                W = bl.W.copy()
+                for r in rows:
+                    W[r, r] = 0.0
+                    total = W[r].sum()
+                    if total > 0:
+                        W[r] /= total
+                bl = bl.with_weights(W)
+            K = self.design.gains[:, h]
+            out.append((alive_index(bl), block_closed_loop(bl, K), block_noise(bl, K)))
+        out = tuple(out)
+        if len(self._cache) >= self.MAX_CACHED:
+            self._cache.clear()
+        self._cache[key] = out
+        return out
+
+
+def initial_error_covariance(scenario: Scenario) -> tuple[np.ndarray, ...]:
+    """Per HDV the joint (n·m)² second moment of the step-0 errors e_{i,0} = x̂_0 − x_0: every AV starts from
+    the same x̂_0 (``sim/world.initial_estimate``), so it is 11ᵀ ⊗ S₀ with S₀ the stated prior's covariance,
+    or, from the zero prior, x₀x₀ᵀ of the stated initial states (a deterministic error: its second moment)."""
+    from itsobs_mesh.sim.world import initial_truth
+
+    n, N, m = len(scenario.avs), len(scenario.hdvs), scenario.motion_model().m
+    ones = np.ones((n, n))
+    if scenario.prior.kind == "stated":
+        S0 = np.diag(np.square(np.asarray(scenario.prior.sigma, dtype=float)))
+        return tuple(np.kron(ones, S0) for _ in range(N))
+    x0 = initial_truth(scenario).reshape(N, m)
+    return tuple(np.kron(ones, np.outer(x0[h], x0[h])) for h in range(N))
+
+
+REJOIN_DECAY = 1e-16  # a resumed AV's stale error is waited out until ρ^{2k} has shrunk it by this much
+
+
+def rejoin_steps(design: "Design") -> int:
+    """Steps the liar detector waits after an AV resumes before it judges again: its stale error is unknown
+    (the HDVs moved on: not a zero-mean error the recursion can carry; measured 8·10⁵ × Gσ on platoon-16),
+    so it is waited out for as long as the design's slowest mode takes to shrink a mean square by
+    ``REJOIN_DECAY`` (an amplitude 10⁸-fold; fig1: 14,735 steps, platoon-16: 110, highway-32: 314)."""
+    rho = design.spectral_radius
+    if not 0.0 < rho < 1.0:
+        return 0
+    return int(np.ceil(np.log(REJOIN_DECAY) / (2.0 * np.log(rho))))

@@ -80,10 +80,22 @@ class Design:
         p = self._params(scenario)
         if not liars:
             return p
-        from itsobs_mesh.design.liar_yardstick import initial_transient_steps, liar_yardstick
+        from itsobs_mesh.design.liar_yardstick import (
+            ErrorDynamics,
+            initial_error_covariance,
+            liar_yardstick,
+            rejoin_steps,
+        )
 
         sd, isolable = liar_yardstick(scenario, self, p.A)
-        return replace(p, disagreement_sd=sd, isolable=isolable, settle_steps=initial_transient_steps(scenario, self))
+        return replace(
+            p,
+            disagreement_sd=sd,
+            isolable=isolable,
+            error_dynamics=ErrorDynamics(scenario, self) if sd is not None else None,
+            initial_cov=initial_error_covariance(scenario),
+            rejoin_steps=rejoin_steps(self),
+        )
 
     def _params(self, scenario: Scenario) -> ObserverParams:
         from itsobs_mesh.design.covariance import per_av_error_covariance  # (covariance needs Design)

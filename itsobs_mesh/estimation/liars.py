@@ -9,18 +9,33 @@ model, both predict the HDVs' state of step k; in an honest run their difference
 
     δ_ij = A (x̂_{j,k-1} − x̂_{i,k-1}) = A (e_j − e_i)
 
-is zero-mean with the covariance the design's closed-form steady state gives for the pair,
-A (P_jj + P_ii − P_ij − P_ji) Aᵀ per HDV (``design.steady_state``: the joint error covariance,
-cross terms included).  The yardstick σ_ij (``ObserverParams.disagreement_sd``, from
-``design.liar_yardstick`` through :func:`disagreement_sd`) is the largest per-component standard
-deviation over the nominal network and every network without one AV whose loss the design survives
-(``ObserverParams.isolable``), so that an isolation — itself such a loss — does not push honest
-pairs past it.  At the first step where some component has |δ_ij,c| > G σ_ij,c, G = ``LIAR_SIGMAS``,
-j is *isolated* if it is isolable: AV i no longer uses anything j sends — neither its estimate nor
-the reading it carries — for the rest of its life (:meth:`LiarDetector.restart` forgets): to AV i the
-liar is a failed in-link, which the weights are renormalised over (``observer.StepPlans``) exactly as
-for a link down.  A neighbour whose loss the design does not survive is *suspected* instead: named,
-still used (dropping it would leave some honest error without a steady state).
+has, per HDV, the covariance A (P_jj + P_ii − P_ij − P_ji) Aᵀ of the joint error covariance P_{k-1}
+(cross terms included).  Its standard deviation σ_ij,c per component is the larger of
+
+* the *forecast* (:class:`DisagreementForecast`): P_k = Φ_k P_{k-1} Φ_kᵀ + Σ_k, the time-varying
+  Lyapunov recursion of the error covariance from the stated prior at step 0 (every AV starts from the
+  same x̂_0, so P_0 = 11ᵀ⊗S₀), with Φ_k, Σ_k the design's error dynamics on the network of step k (the
+  faults in force and the deliveries of that step, ``design.liar_yardstick.ErrorDynamics``); so the
+  initial transient and the transient after a fault are judged with the covariance they are predicted
+  to have, and a steady state is reached by the recursion itself (it stops iterating once it has);
+* the *floor* ``sigma`` (``ObserverParams.disagreement_sd``, ``design.liar_yardstick``): the largest
+  steady state over the nominal network and every network without one AV whose loss the design survives
+  (``ObserverParams.isolable``), so that an isolation by the liar's neighbours — itself such a loss, which
+  the other AVs' forecast does not know of — does not push honest pairs past it.
+
+At the first step where some component has |δ_ij,c| > G σ_ij,c, G = ``LIAR_SIGMAS``, j is *isolated* if
+it is isolable: AV i no longer uses anything j sends — neither its estimate nor the reading it carries —
+for the rest of its life (:meth:`LiarDetector.restart` forgets): to AV i the liar is a failed in-link,
+which the weights are renormalised over (``observer.StepPlans``) exactly as for a link down.  A
+neighbour whose loss the design does not survive is *suspected* instead: named, still used (dropping it
+would leave some honest error without a steady state).
+
+A restarted AV starts from its neighbours' estimates: at that step its row of Φ mixes only what it
+heard (``ErrorDynamics.of``'s ``restarted``), so the recursion carries it.  A resumed AV brings a stale
+error that is not a zero-mean one the recursion could carry (the HDVs moved on): after it the forecast
+judges nothing for ``rejoin`` steps (``design.liar_yardstick.rejoin_steps``: until the design's slowest
+mode has shrunk an amplitude 10⁸-fold); the recursion goes on meanwhile (carrying every other change),
+with the resumed AV's covariance of before its pause.
 
 Why immediate, not over a window: a lie that is used once is averaged into AV i's estimate and then
 into everyone's, and the contaminated honest AVs then disagree with their other neighbours too.  A
@@ -31,30 +46,28 @@ isolated the step it crosses it).
 
 False alarms.  For a Gaussian δ, P(|δ_c| > G σ_c) = erfc(G/√2): 1.5e-23 per component at G = 10, so
 even highway-32 (a few thousand components per AV-step) stays many orders below the gate's stated
-1e-6 per AV-step (``gate.FALSE_ALARM_RATE``).  The honest δ is not exactly the steady state (the
-initial transient, a fault: neither is judged, see ``calls`` and ``suspended`` below); ``peak`` says
-how near an honest run came — measured 0.297 of the threshold on paper-fig1, 0.413 on platoon-16
+1e-6 per AV-step (``gate.FALSE_ALARM_RATE``).  A deterministic error (the zero prior's: x̂_0 = 0) is
+carried as its second moment, which bounds it.  ``peak`` says how near an honest run came
 (docs/decisions/liars.md).
 
 Attacker model (docs/decisions/liars.md): any number of AVs may send any well-formed estimate on
-their own key (the codec rejects the malformed); each honest AV judges its in-neighbours only. What a
-liar cannot hide is a lie larger than G σ in one component; what is not caught: lies in its readings
-(y and R are its own claim; the gate's limit too), and lies kept below G σ.  The honest AVs stay on a
-stable observer when the isolated set is a failure the design tolerates (one AV for a fault-tolerant
-design).
+their own key (the codec rejects the malformed); each honest AV judges its in-neighbours only and stops
+judging after its first verdict (one liar per neighbourhood).  What a liar cannot hide is a lie larger
+than G σ in one component, from step 1 on; what is not caught: lies in its readings (y and R are its own
+claim; the gate's limit too), lies kept below G σ, lies within ``rejoin`` steps of a rejoin.  The honest
+AVs stay on a stable observer when the isolated set is a failure the design tolerates (one AV for a
+fault-tolerant design).
 
 State, per AV (plain arrays, so a batched engine can mirror it):
 
 * ``isolated_at`` — (n,) int64: the detector's step count at which AV j was isolated, −1 if not;
 * ``peak`` — float: the largest max_c |δ_ij,c| / (G σ_ij,c) seen over the neighbours not isolated;
-* ``calls`` — int: the steps seen so far (the clock of ``isolated_at``); nothing is judged while
-  ``calls`` ≤ ``settle``, the design's predicted initial transient (``ObserverParams.settle_steps``);
-* ``suspended`` — bool: judging stopped for good once any fault was applied (:meth:`suspend`) or
-  this AV isolated someone (without the liar the network is no longer the nominal one either: measured,
-  fig1's honest AVs then isolated each other).  So each AV isolates at most the neighbours that cross
-  the threshold at one step — one liar per neighbourhood, the attacker model.
+* ``calls`` — int: the steps seen so far (the clock of ``isolated_at``);
+* ``suspended`` — bool: judging stopped for good once this AV isolated or suspected someone (without
+  the liar the network is no longer the one the forecast follows: measured, fig1's honest AVs then
+  isolated each other).
 
-``sigma`` — (n, N·m) σ_ij of row i — is the design's and never changes.
+``sigma`` — (n, N·m) the floor of row i — is the design's and never changes.
 """
 
 from __future__ import annotations
@@ -64,6 +77,7 @@ from typing import Mapping
 
 import numpy as np
 
+ROUNDING_TOL = 1e-6  # |δ_c| within this × (1 + |A x̂_i|_c) beyond G σ_c is rounding (σ_c ≈ 0: a state the design fixes)
 LIAR_SIGMAS = 10.0  # G: P(|δ_c| > 10 σ_c) = 1.5e-23 per component of a Gaussian δ (module docstring)
 
 
@@ -115,10 +129,6 @@ class LiarDetector:
         (n,) bool: the AVs whose loss the design survives (``ObserverParams.isolable``); a neighbour
         that crosses the threshold but is not isolable is *suspected* (named, still used: without it
         some honest error has no steady state).  None: all isolable.
-    settle : int
-        Steps the detector waits before it judges (``ObserverParams.settle_steps``, the design's
-        predicted initial transient: before its end an honest neighbour still converging disagrees
-        by more than the steady state's σ, measured 10³ σ at step 2 of platoon-16).
     """
 
     me: int
@@ -126,21 +136,17 @@ class LiarDetector:
     sigma: np.ndarray = field(repr=False)
     sigmas: float = LIAR_SIGMAS
     isolable: np.ndarray | None = field(default=None, repr=False)
-    settle: int = 0
     suspended: bool = False
     isolated_at: np.ndarray = field(init=False, repr=False)
     suspected_at: np.ndarray = field(init=False, repr=False)
     peak: float = 0.0
     calls: int = 0
-    _inv: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.isolated_at = np.full(self.sigma.shape[0], -1, dtype=np.int64)
         self.suspected_at = np.full(self.sigma.shape[0], -1, dtype=np.int64)
         if self.isolable is None:
             self.isolable = np.ones(self.sigma.shape[0], dtype=bool)
-        with np.errstate(divide="ignore"):  # a component the design predicts exactly (σ = 0) is not judged
-            self._inv = np.where(self.sigma > 0, 1.0 / (self.sigmas * self.sigma), 0.0)
 
     def restart(self) -> None:
         """Forget every verdict (a new process)."""
@@ -150,29 +156,31 @@ class LiarDetector:
         self.calls = 0
         self.suspended = False
 
-    def suspend(self) -> None:
-        """Stop judging for good (verdicts already made stay): the yardstick is the nominal network's
-        steady state, and after a fault an honest pair's disagreement is not that (measured: 1.9·10⁴ σ
-        on paper-fig4 after its link loss).  Called by the run when any fault is applied."""
-        self.suspended = True
-
     def isolated(self) -> tuple[int, ...]:
         return tuple(int(j) for j in np.flatnonzero(self.isolated_at >= 0))
 
     def suspected(self) -> tuple[int, ...]:
         return tuple(int(j) for j in np.flatnonzero(self.suspected_at >= 0))
 
-    def judge(self, own: np.ndarray, heard: Mapping[int, np.ndarray]) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    def judge(
+        self, own: np.ndarray, heard: Mapping[int, np.ndarray], forecast: np.ndarray | None | bool = True
+    ) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """Judge this step's ``heard`` = {j: x̂_{j,k-1}} against ``own`` = x̂_{me,k-1}; returns the
-        neighbours isolated and those newly suspected at this step (neither is judged again)."""
+        neighbours isolated and those newly suspected at this step (neither is judged again).
+        ``forecast``: (n, N·m) the forecast σ of row ``me`` for this step (the threshold is the larger of
+        it and the floor ``sigma``), None while the forecast waits out a rejoin (nothing is judged), True:
+        the floor alone."""
         self.calls += 1
         js = [j for j in heard if j != self.me and self.isolated_at[j] < 0 and self.suspected_at[j] < 0]
-        if not js or self.calls <= self.settle or self.suspended:
+        if not js or self.suspended or forecast is None:
             return (), ()
         N, m = self.A.shape[0], self.A.shape[1]
         D = np.array([heard[j] for j in js]) - own  # (J, N·m)
         delta = np.einsum("hab,jhb->jha", self.A, D.reshape(len(js), N, m)).reshape(len(js), -1)
-        q = np.abs(delta) * self._inv[js]  # > 1: outside the threshold
+        sd = self.sigma[js] if forecast is True else np.maximum(self.sigma[js], np.asarray(forecast)[js])
+        # rounding is no lie: a component the design predicts (nearly) exactly gets a relative tolerance
+        own_pred = np.einsum("hab,hb->ha", self.A, own.reshape(N, m)).reshape(-1)
+        q = np.abs(delta) / (self.sigmas * sd + ROUNDING_TOL * (1.0 + np.abs(own_pred)))  # > 1: outside
         worst = q.max(axis=1)
         out = [j for j, w in zip(js, worst) if not w <= 1.0]  # (NaN is outside too)
         new = tuple(j for j in out if self.isolable[j])
@@ -185,3 +193,110 @@ class LiarDetector:
         if honest.size and float(honest.max()) > self.peak:
             self.peak = float(honest.max())
         return new, sus
+
+
+Topology = tuple[frozenset, frozenset, frozenset]  # (silent AVs, blocked arcs among the others, AVs restarted)
+NOMINAL: Topology = (frozenset(), frozenset(), frozenset())
+CONVERGED_TOL = 1e-12  # the recursion stops iterating once a step changes P by less than this, relatively
+
+
+def step_topology(
+    state, silent: frozenset, arcs, step: int, seed: int, deadline_ms: float, restarted: frozenset = frozenset()
+) -> Topology:
+    """The network of one step as the forecast needs it: the ``silent`` AVs (dead, paused), the arcs among
+    the others whose message of ``step`` the delivery rule ``state.delivered`` does not deliver, and the AVs
+    that restart at this step (they rejoin with no estimate of their own)."""
+    blocked = frozenset(
+        a for a in arcs if a[0] not in silent and a[1] not in silent and not state.delivered(a, step, seed, deadline_ms)
+    )
+    return frozenset(silent), blocked, frozenset(restarted)
+
+
+def _rejoins(before: Topology, after: Topology) -> bool:
+    """Someone comes back at ``after`` with a stale estimate: silent before and not now, not restarted (a
+    restarted AV starts from its neighbours' estimates: the dynamics of that step carry it)."""
+    return bool(before[0] - after[0] - after[2])
+
+
+class DisagreementForecast:
+    """σ of each component of A(e_j − e_i) at every step, from the time-varying error covariance (module
+    docstring): P_k = Φ_k P_{k−1} Φ_kᵀ + Σ_k from P_0, per HDV, over the alive AVs of each step.
+
+    Parameters
+    ----------
+    dynamics : object
+        ``of(silent, blocked)`` → per HDV (alive AV indices, Φ, Σ) (``design.liar_yardstick.ErrorDynamics``).
+    A : numpy.ndarray
+        (N, m, m) per-HDV transition.
+    n : int
+        Number of AVs.
+    initial : sequence of numpy.ndarray
+        Per HDV the (n·m)² second moment of the step-0 errors (``design.liar_yardstick.initial_error_covariance``).
+    rejoin : int
+        Steps judged by nobody after an AV rejoins (``design.liar_yardstick.rejoin_steps``).
+    start : int
+        The step the forecast starts at; after step 0 (a process that joins a running run) it waits
+        ``rejoin`` steps, as after a rejoin, its recursion started from ``initial``.
+
+    One forecast serves every AV of a run (it depends on the step and the faults only): ``simulate`` shares
+    one, each agent process keeps its own.
+    """
+
+    def __init__(self, dynamics, A: np.ndarray, n: int, initial, rejoin: int, start: int = 0):
+        self.dynamics, self.A, self.n, self.rejoin = dynamics, A, n, int(rejoin)
+        self.m = A.shape[1]
+        self.P = [np.array(p, dtype=float) for p in initial]
+        self.k = int(start)
+        self.topology: Topology = NOMINAL
+        self.converged = False
+        self.wait_until = self.k + self.rejoin if self.k > 0 else -1
+        self._sd: np.ndarray | None = None
+
+    def advance(self, k: int, topology_of) -> None:
+        """Carry P to step ``k`` (``topology_of(step)`` → the :data:`Topology` of that step)."""
+        while self.k < k:
+            self.k += 1
+            self._step(topology_of(self.k))
+
+    def sd(self, k: int, topology_of) -> np.ndarray | None:
+        """(n, n, N·m): σ of A(e_j − e_i) for judging step ``k`` (the errors of step k−1); None while waiting
+        out a rejoin."""
+        self.advance(k - 1, topology_of)
+        if self.k < self.wait_until or _rejoins(self.topology, topology_of(k)):
+            return None  # (a stale estimate arrives at the step its AV rejoins: not judged either)
+        if self._sd is None:
+            alive = np.array([i for i in range(self.n) if i not in self._silent_index()], dtype=int)
+            sel = self._sel(alive)
+            self._sd = disagreement_sd(self.A, [P[np.ix_(sel, sel)] for P in self.P], self.n, alive)
+        return self._sd
+
+    def _silent_index(self) -> set[int]:
+        ids = getattr(self.dynamics, "av_ids", None)
+        if ids is None:
+            return set()
+        return {ids.index(a) for a in self.topology[0] if a in ids}
+
+    def _sel(self, alive: np.ndarray) -> np.ndarray:
+        m = self.m
+        return (alive[:, None] * m + np.arange(m)).ravel()
+
+    def _step(self, topology: Topology) -> None:
+        if topology != self.topology:
+            if _rejoins(self.topology, topology):  # someone rejoined: its stale error is waited out
+                self.wait_until = self.k + self.rejoin
+            self.topology, self.converged, self._sd = topology, False, None
+        if self.converged:
+            return
+        dyn = self.dynamics.of(*topology)
+        change = 0.0
+        for h, (alive, Phi, S) in enumerate(dyn):
+            sel = self._sel(alive)
+            Pa = self.P[h][np.ix_(sel, sel)]
+            Pn = Phi @ Pa @ Phi.T + S
+            Pn = 0.5 * (Pn + Pn.T)
+            scale = float(np.max(np.abs(Pn))) if Pn.size else 0.0
+            if scale > 0:
+                change = max(change, float(np.max(np.abs(Pn - Pa))) / scale)
+            self.P[h][np.ix_(sel, sel)] = Pn
+        self._sd = None
+        self.converged = change < CONVERGED_TOL

@@ -51,7 +51,12 @@ class ObserverParams:
     # (the largest over the nominal network and those without one isolable AV), and the isolable AVs
     disagreement_sd: np.ndarray | None = field(default=None, repr=False)  # (n, n, N·m)
     isolable: np.ndarray | None = field(default=None, repr=False)  # (n,) bool
-    settle_steps: int = 0  # the initial transient the design predicts: the detector judges after it
+    # the detector's forecast of the error covariance (liars.DisagreementForecast): the design's error
+    # dynamics on any network (design.liar_yardstick.ErrorDynamics), the step-0 second moment per HDV, and
+    # the steps nobody is judged after an AV rejoins
+    error_dynamics: object | None = field(default=None, repr=False, compare=False)
+    initial_cov: tuple | None = field(default=None, repr=False, compare=False)
+    rejoin_steps: int = 0
 
     @property
     def n(self) -> int:

@@ -17,11 +17,12 @@ Inputs of step k of AV i, all explicit (no globals, no clock, no I/O):
 AV indices are those of ``ObserverParams.av_ids``.  The weights are renormalised over who was heard
 (``observer.StepPlans``).  With ``gate=True`` the neighbours' estimates first pass AV i's
 :class:`~itsobs_mesh.estimation.gate.NeighbourGate` (not when ``own`` is None: a restarting AV has no
-yardstick).  Before the gate, with ``isolate=True``, AV i's
+yardstick).  Before the gate, with ``isolate=True`` (the default), AV i's
 :class:`~itsobs_mesh.estimation.liars.LiarDetector` judges each heard estimate against its own,
-propagated by the model; a neighbour it isolates is, from that step on, not heard at all (neither
-its estimate nor the reading its message carries).  On an honest run neither fires, and the step is
-exactly the certified observer's.  The gate and the detector keep state (its innovation scales, the flag counts), so one :class:`AvStep`
+propagated by the model, with the threshold the error covariance forecast of that step gives
+(:meth:`AvStep.at_step` hands it the step and its network); a neighbour it isolates is, from that step
+on, not heard at all (neither its estimate nor the reading its message carries).  On an honest run
+neither fires, and the step is exactly the certified observer's.  The gate and the detector keep state (its innovation scales, the flag counts), so one :class:`AvStep`
 belongs to one AV for its whole life (a restarted AV gets a new one, or :meth:`AvStep.restart`).
 
 Example
@@ -45,7 +46,7 @@ from typing import Mapping
 import numpy as np
 
 from itsobs_mesh.estimation.gate import NeighbourGate
-from itsobs_mesh.estimation.liars import LiarDetector
+from itsobs_mesh.estimation.liars import DisagreementForecast, LiarDetector
 from itsobs_mesh.estimation.observer import Measurement, ObserverParams, StepPlans
 
 
@@ -58,6 +59,8 @@ class _GateState:
     liars: LiarDetector | None = None
     last_isolated: tuple[int, ...] = ()
     last_suspected: tuple[int, ...] = ()
+    forecast: DisagreementForecast | None = None
+    forecast_row: object = True  # the forecast σ of this AV's row for the coming step (LiarDetector.judge)
 
 
 @dataclass(frozen=True)
@@ -74,9 +77,11 @@ class AvStep:
         Gate the neighbours' estimates (``NeighbourGate``; on in the runtime and by default in simulate).
     isolate : bool
         Isolate neighbours whose estimates disagree with AV i's beyond what the design predicts
-        (``LiarDetector``; off by default: on platoon-16 isolating a liar that cuts the line made the
-        honest AVs isolate each other and diverge, docs/decisions/liars.md; never on without
-        ``params.disagreement_sd``).
+        (``LiarDetector``; on by default, never on without ``params.disagreement_sd``: ``Design.params``
+        with ``liars=True`` computes it).
+    forecast : DisagreementForecast or None
+        The run's error covariance forecast, shared by every AV of an in-process run; None: this AvStep
+        makes its own (an agent process) at its first :meth:`at_step`.
 
     Attributes
     ----------
@@ -96,7 +101,8 @@ class AvStep:
     params: ObserverParams = field(repr=False)
     i: int
     gate: bool = True
-    isolate: bool = False
+    isolate: bool = True
+    forecast: DisagreementForecast | None = field(default=None, repr=False, compare=False)
     _plans: StepPlans = field(init=False, repr=False, compare=False)
     _state: _GateState = field(init=False, repr=False, compare=False)
 
@@ -112,13 +118,24 @@ class AvStep:
         self._state.last_flagged = ()
         sd = self.params.disagreement_sd
         self._state.liars = (
-            LiarDetector(
-                self.i, self.params.A, sd[self.i], isolable=self.params.isolable, settle=self.params.settle_steps
-            )
+            LiarDetector(self.i, self.params.A, sd[self.i], isolable=self.params.isolable)
             if self.isolate and sd is not None
             else None
         )
         self._state.last_isolated = self._state.last_suspected = ()
+        self._state.forecast = self.forecast
+        self._state.forecast_row = True
+
+    def at_step(self, k: int, topology_of) -> None:
+        """The step about to be taken and the network of every step so far (``topology_of(step)`` →
+        ``liars.Topology``): the detector's threshold of step k is the forecast's (``liars.py``)."""
+        st, p = self._state, self.params
+        if st.liars is None or p.error_dynamics is None or p.initial_cov is None:
+            return
+        if st.forecast is None:  # a process of its own: a forecast of its own, from the step it starts at
+            st.forecast = DisagreementForecast(p.error_dynamics, p.A, p.n, p.initial_cov, p.rejoin_steps, max(k - 1, 0))
+        sd = st.forecast.sd(k, topology_of)
+        st.forecast_row = None if sd is None else sd[self.i]
 
     @property
     def last_flagged(self) -> tuple[int, ...]:
@@ -134,12 +151,6 @@ class AvStep:
     def gate_flags(self) -> dict[int, int]:
         g = self._state.gate
         return dict(g.flagged) if g is not None else {}
-
-    def fault_applied(self) -> None:
-        """A fault changed the network: the detector's nominal yardstick no longer holds, it stops
-        judging (``LiarDetector.suspend``); its verdicts stay."""
-        if self._state.liars is not None:
-            self._state.liars.suspend()
 
     @property
     def last_isolated(self) -> tuple[int, ...]:
@@ -182,7 +193,7 @@ class AvStep:
         st.last_isolated = st.last_suspected = ()
         if st.liars is not None:
             if own is not None:
-                st.last_isolated, st.last_suspected = st.liars.judge(own, heard)
+                st.last_isolated, st.last_suspected = st.liars.judge(own, heard, st.forecast_row)
             out = st.liars.isolated()
             if out:  # an isolated neighbour is not heard: neither its estimate nor its reading
                 heard = {j: x for j, x in heard.items() if j not in out}

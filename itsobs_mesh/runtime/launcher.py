@@ -270,7 +270,7 @@ def run_scenario(
     topology: str = "router",
     on_started: Callable[[dict], None] | None = None,
     world_args: Sequence[str] = (),
-    isolate: bool = False,
+    isolate: bool = True,
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
 
@@ -284,7 +284,7 @@ def run_scenario(
     has ``run_id``, ``endpoints`` (the launcher's first; agents started by hand connect to it),
     ``workdir`` and, for ``on_ready``, the children's ``pids``.  ``world_args`` are appended to the world's
     command line (experiments: e.g. ``--catch-up-gap``, ``--deadline-fraction``).  ``isolate``: every
-    agent runs its liar detector (``estimation/liars.py``), as ``simulate(isolate=True)``.
+    agent runs its liar detector (``estimation/liars.py``), as ``simulate`` (on by default; False: ``--no-isolate``).
     """
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -332,7 +332,7 @@ class _RunSpec:
     keep_logs: bool
     topology: str
     world_args: tuple[str, ...]
-    isolate: bool = False  # every agent runs its liar detector (estimation/liars.py)
+    isolate: bool = True  # every agent runs its liar detector (estimation/liars.py)
 
 
 class _Run:
@@ -873,7 +873,7 @@ class RunOptions:
     record: str | None = None  # a Rerun file written by a recorder process
     join_timeout: float = 60.0
     quiet_zenoh: bool = False  # Zenoh logs to stdout: keep a JSON report there parseable
-    isolate: bool = False  # every agent runs its liar detector (estimation/liars.py)
+    isolate: bool = True  # every agent runs its liar detector (estimation/liars.py)
 
 
 def launch(

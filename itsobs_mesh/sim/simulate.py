@@ -14,6 +14,7 @@ import numpy as np
 
 from itsobs_mesh.analysis.alarms import Alarm, AlarmTracker
 from itsobs_mesh.design import Design, default_design
+from itsobs_mesh.estimation.liars import NOMINAL, DisagreementForecast, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
 from itsobs_mesh.faults import FaultState, topology_changes
@@ -116,13 +117,13 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     *,
     gate: bool = True,
-    isolate: bool = False,
+    isolate: bool = True,
     tamper: Callable[[int, int, np.ndarray], np.ndarray] | None = None,
 ) -> SimulationResult:
     """Run the scenario in-process: the world, every AV's observer step, the scheduled faults.
 
     ``gate``: each AV's neighbour gate (gate.py; on, as in the runtime).  ``isolate``: each AV's liar
-    detector (liars.py; off by default, docs/decisions/liars.md).  ``tamper(k, j, x̂)``: for
+    detector (liars.py; on, as in the runtime; docs/decisions/liars.md).  ``tamper(k, j, x̂)``: for
     experiments with a compromised vehicle, what AV j's neighbours receive at step k instead of its
     estimate x̂ of step k−1 (its own estimate is not changed).
     """
@@ -143,7 +144,13 @@ def simulate(
     deadline_ms = scenario.dt * 1000.0
 
     est: dict[int, np.ndarray] = {i: initial_estimate(scenario) for i in range(n)}
-    avs = [AvStep(params, i, gate, isolate) for i in range(n)]
+    forecast = (  # the liar detectors' error covariance forecast: one for the run, it depends on the faults only
+        DisagreementForecast(params.error_dynamics, params.A, n, params.initial_cov, params.rejoin_steps)
+        if isolate and params.error_dynamics is not None and params.initial_cov is not None
+        else None
+    )
+    avs = [AvStep(params, i, gate, isolate, forecast) for i in range(n)]
+    topologies: dict[int, tuple] = {}  # the network of each step, as the forecast reads it (liars.step_topology)
     isolations: list[tuple[int, str, str]] = []
     suspicions: list[tuple[int, str, str]] = []  # crossed the threshold, not isolable (liars.py)
     state = FaultState()
@@ -172,14 +179,22 @@ def simulate(
             elif f.kind == "restart":
                 est.pop(idx[f.av], None)  # a restarted AV starts from its neighbours' estimates
                 avs[idx[f.av]].restart()  # (a new process: it learns its gate again)
-        if k in schedule:  # the liar detector's yardstick is the nominal network's (liars.py)
-            for av in avs:
-                av.fault_applied()
         if any(topology_changes(f) for f in schedule.get(k, [])):
             raised, cleared = tracker.update(k, state.network(base))
             events.extend((k, f"alarm: {a.describe()}") for a in raised)
             events.extend((k, f"alarm cleared: {a.describe()}") for a in cleared)
         _, truth, readings = world.step()
+        if forecast is not None:
+            silent = state.dead | state.paused
+            if state == FaultState() and len(est) == n and k not in schedule:
+                topologies[k] = NOMINAL
+            else:  # an AV without an estimate (restarted, nobody heard yet) sends none either
+                waiting = frozenset(av_ids[i] for i in range(n) if i not in est) - silent
+                back = frozenset(f.av for f in schedule.get(k, []) if f.kind == "restart")
+                quiet, blocked, back = step_topology(state, silent, base.arcs, k, seed, deadline_ms, back)
+                blocked |= {a for a in base.arcs if a[0] in waiting and a[1] not in silent}
+                topologies[k] = (quiet, blocked, back)
+            topologies.pop(k - 2, None)
         new: dict[int, np.ndarray] = {}
         for i in range(n):
             me = av_ids[i]
@@ -195,6 +210,7 @@ def simulate(
                 heard[j] = est[j] if tamper is None else tamper(k, j, est[j])
                 if av_ids[j] in readings:
                     meas[j] = readings[av_ids[j]]
+            avs[i].at_step(k, topologies.__getitem__)
             post = avs[i].step(est.get(i), heard, meas)
             isolations.extend((k, me, av_ids[j]) for j in avs[i].last_isolated)
             suspicions.extend((k, me, av_ids[j]) for j in avs[i].last_suspected)

@@ -40,6 +40,7 @@ from typing import Protocol
 
 import numpy as np
 
+from itsobs_mesh.estimation.liars import NOMINAL, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
 from itsobs_mesh.runtime import codec
@@ -245,7 +246,13 @@ class AgentCore:
         self._sender_of = {keys.msg(j): j for j in self.in_nbrs}
         self.dim = params.dim
         self.deadline_ms_nominal = setup.dt * 1000.0
-        self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", False))
+        self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", True))
+        self._arcs = tuple(  # every arc of the scenario's network (sender, receiver), for _topology
+            (self.ids[j], self.ids[i])
+            for i in range(params.n)
+            for j in range(params.n)
+            if i != j and params.hears[i, j]
+        )
         self.inbox = Inbox(me, self.dim)
         self.counters = Counters()
         self.isolations: list[tuple[int, str]] = []  # (step, neighbour this AV isolated from then on)
@@ -515,8 +522,7 @@ class AgentCore:
         r, step = st.reading, st.reading.step
         self.counters.wait_nbrs_s += max(0.0, now - st.t_wait)
         used = self._sort_heard(st)
-        if self.timeline.state_at(step) != NOMINAL_FAULTS:  # as simulate: from the first fault on, the
-            self.avstep.fault_applied()  # liar detector stops judging (estimation/liars.py)
+        self.avstep.at_step(step, self._topology)  # the liar detector's threshold of this step (liars.py)
         post = self.avstep.step(None if st.fresh else self.est, used.estimates, used.readings)
         for jj in self.avstep.last_suspected:
             self.suspicions.append((step, self.ids[jj]))
@@ -548,6 +554,14 @@ class AgentCore:
         self._step = None
         self.phase = Phase.TICK
         self._idle_since = now
+
+    def _topology(self, step: int):
+        """The network of ``step`` as simulate gives it to the liar detector's forecast (liars.step_topology)."""
+        arcs = self.timeline.state_at(step) if self.timeline.seq >= 0 else NOMINAL_FAULTS
+        if arcs == NOMINAL_FAULTS:
+            return NOMINAL
+        back = frozenset(a for a, k in arcs.fresh if k == step)
+        return step_topology(arcs, arcs.silent, self._arcs, step, self.setup.seed, self.deadline_ms_nominal, back)
 
     def _sort_heard(self, st: _Step) -> _Heard:
         """What of the step's messages enters the step (delivered by the fault state, not fresh), and why the

@@ -51,7 +51,7 @@ class AgentSetup:
     params: ObserverParams = field(repr=False)
     sensors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
     initial: np.ndarray | None = field(default=None, repr=False)  # x̂_{0|0}: sim/world.py initial_estimate
-    isolate: bool = False  # run the liar detector (estimation/liars.py), as simulate(isolate=True)
+    isolate: bool = True  # run the liar detector (estimation/liars.py), as simulate does by default
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario", params: ObserverParams) -> "AgentSetup":
@@ -77,7 +77,7 @@ def load_setup(path: str | Path) -> AgentSetup:
     return setup
 
 
-def load_params(scenario: "Scenario", design_file: str | Path | None = None, liars: bool = False) -> ObserverParams:
+def load_params(scenario: "Scenario", design_file: str | Path | None = None, liars: bool = True) -> ObserverParams:
     """Observer parameters from a ``--design`` file, or of the default design (as ``simulate``); design/ is
     imported here only: an agent started by the launcher gets its parameters and never loads scipy."""
     from itsobs_mesh.design import default_design, load_design
