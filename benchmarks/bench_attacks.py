@@ -1,15 +1,19 @@
 """The attack table: one lying AV against the liar detector (estimation/liars.py), side by side with the
 honest run of the same scenario, seed and design.
 
-For each scenario: the honest run, then one AV (the middle one of the scenario's order) sending, from
-the step after the design's predicted initial transient (``ObserverParams.settle_steps``) on, its
-estimate with: +20 m/s on every velocity; a velocity drift of 0.01 m/s per step; +1 m on every
-position; +500 on every component.  Printed per lie: the honest AVs' mean MSE over the last
+For each scenario and each start of the lie (``--when``): the honest run, then one AV (the isolable
+one nearest the middle of the scenario's order) sending, from that step on, its estimate with: +20 m/s
+on every velocity; a velocity drift of 0.01 m/s per step; +1 m on every position; +500 on every
+component.  Starts: ``1`` (its first message: inside the initial transient), ``settled`` (the step after
+the design's predicted initial transient, ``design.liar_yardstick.initial_transient_steps``), ``fault``
+(the step right after a tolerated link failure, not one of the liar's, injected at step
+``--fault-at``; the honest run then has that fault too).  Printed per lie: the honest AVs' mean MSE over the last
 ``--window`` steps divided by the honest run's over the same steps (worst honest AV, and the mean), who
 isolated the liar and how many steps after the lie began, and whether anyone honest was isolated.
 The honest run's line gives its isolations (false alarms: must be 0) and the largest |δ|/(Gσ) seen.
 
     PYTHONPATH=. python3 benchmarks/bench_attacks.py [--scenarios paper-fig1 platoon-16 highway-32]
+        [--when 1 settled fault] [--lies velocity position]
 """
 
 from __future__ import annotations
@@ -21,8 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from itsobs_mesh.campaign.runs import with_faults
 from itsobs_mesh.design import default_design
-from itsobs_mesh.scenario import load_scenario
+from itsobs_mesh.design.fault_tolerance import tolerated_failure_networks
+from itsobs_mesh.design.liar_yardstick import initial_transient_steps
+from itsobs_mesh.scenario import FaultSpec, load_scenario
 from itsobs_mesh.sim.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,57 +55,80 @@ def lies(model, start: int) -> dict:
     }
 
 
+def _link_fault(scn, liar: str, at: int):
+    """A tolerated link failure that does not touch the liar, as a FaultSpec at step ``at``."""
+    for f, _ in tolerated_failure_networks(scn):
+        if f.kind == "link" and liar not in f.target:
+            return FaultSpec(at, "link-down", tuple(f.target), direction="both" if not f.directed else "forward")
+    return None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", nargs="+", default=["paper-fig1", "platoon-16", "highway-32"])
+    ap.add_argument("--when", nargs="+", default=["1", "settled", "fault"], choices=["1", "settled", "fault"])
+    ap.add_argument("--lies", nargs="+", default=None, help="substrings of the lies to run (default: all)")
+    ap.add_argument("--fault-at", type=int, default=200, help="step of the link failure of --when fault")
     ap.add_argument("--after", type=int, default=1000, help="steps run after the lie begins")
     ap.add_argument("--window", type=int, default=500, help="the last steps the MSE is measured over")
     a = ap.parse_args(argv)
     for name in a.scenarios:
-        scn = load_scenario(ROOT / "deploy" / "scenarios" / f"{name}.toml")
-        t0 = time.monotonic()
-        design = default_design(scn)
-        params = design.params(scn, liars=True)
-        start = params.settle_steps + 1
-        steps = start + a.after
-        n = len(scn.av_ids)
+        base_scn = load_scenario(ROOT / "deploy" / "scenarios" / f"{name}.toml")
+        design = default_design(base_scn)
+        params = design.params(base_scn, liars=True)
+        n = len(base_scn.av_ids)
         # the isolable AV nearest the middle (an AV whose loss the design does not survive is only named)
         liar = min(np.flatnonzero(params.isolable), key=lambda i: abs(i - n // 2), default=n // 2)
-        honest = [i for i in range(len(scn.av_ids)) if i != liar]
-        nominal = simulate(scn, design=design, steps=steps, isolate=True)
-        win = slice(steps + 1 - a.window, steps + 1)
-        base = nominal.mse[win][:, honest].mean(axis=0)
-        print(
-            f"{name}: {len(scn.av_ids)} AVs, liar {scn.av_ids[liar]}, lie from step {start} (settle "
-            f"{params.settle_steps}), {steps} steps, MSE over the last {a.window}; design "
-            f"{design.method}; isolable AVs {int(params.isolable.sum())}/{n}"
-        )
-        print(
-            f"  honest run: isolations {len(nominal.isolations)} (false alarms), largest |δ|/(Gσ) "
-            f"{max(nominal.liar_peak.values(), default=0.0):.3g}, honest mean MSE {base.mean():.4g}"
-        )
-        for lie, fn in lies(scn.motion_model(), start).items():
-
-            def tamper(k, j, x, fn=fn):
-                return fn(k, x) if (j == liar and k >= start) else x
-
-            r = simulate(scn, design=design, steps=steps, tamper=tamper, isolate=True)
-            plain = simulate(scn, design=design, steps=steps, tamper=tamper)
-            unprotected = np.nanmax(plain.mse[win][:, honest].mean(axis=0) / base)
-            got = r.mse[win][:, honest].mean(axis=0)
-            ratio = got / base
-            by = sorted((av, k - start) for k, av, j in r.isolations if j == scn.av_ids[liar])
-            sus = sorted(av for k, av, j in r.suspicions if j == scn.av_ids[liar])
-            wrong = [(k, av, j) for k, av, j in r.isolations if scn.av_ids[liar] not in (av, j)]
-            delay = max((d for _, d in by), default=None)
+        honest = [i for i in range(n) if i != liar]
+        for when in a.when:
+            t0 = time.monotonic()
+            scn, note = base_scn, ""
+            if when == "1":
+                start = 1
+            elif when == "settled":
+                start = initial_transient_steps(base_scn, design) + 1
+            else:
+                fault = _link_fault(base_scn, base_scn.av_ids[liar], a.fault_at)
+                if fault is None:
+                    print(f"{name}: no tolerated link failure without the liar: --when fault skipped")
+                    continue
+                scn, start, note = with_faults(base_scn, (fault,)), a.fault_at + 1, f" after {fault.describe()}"
+            steps = start + a.after
+            nominal = simulate(scn, design=design, steps=steps)
+            win = slice(steps + 1 - a.window, steps + 1)
+            base = nominal.mse[win][:, honest].mean(axis=0)
             print(
-                f"  {lie:30s} honest MSE x{np.nanmax(ratio):10.4g} worst, x{np.nanmean(ratio):10.4g} mean; "
-                f"isolated by {len(by)} AV(s) within {delay} steps of the lie; honest isolated: {len(wrong)}; suspected by {len(sus)}; "
-                f"without the detector x{unprotected:.4g} worst"
+                f"{name}: {n} AVs, liar {scn.av_ids[liar]}, lie from step {start} ({when}{note}), {steps} steps, "
+                f"MSE over the last {a.window}; design {design.method}; isolable AVs {int(params.isolable.sum())}/{n}"
             )
-            if wrong:
-                print(f"    honest isolated (step, by, whom): {wrong[:6]}")
-        print(f"  ({time.monotonic() - t0:.0f} s)", flush=True)
+            print(
+                f"  honest run: verdicts {len(nominal.isolations) + len(nominal.suspicions)} (false alarms), "
+                f"largest |δ|/(Gσ) {max(nominal.liar_peak.values(), default=0.0):.3g}, honest mean MSE {base.mean():.4g}"
+            )
+            for lie, fn in lies(scn.motion_model(), start).items():
+                if a.lies and not any(w in lie for w in a.lies):
+                    continue
+
+                def tamper(k, j, x, fn=fn):
+                    return fn(k, x) if (j == liar and k >= start) else x
+
+                r = simulate(scn, design=design, steps=steps, tamper=tamper)
+                plain = simulate(scn, design=design, steps=steps, tamper=tamper, isolate=False)
+                unprotected = np.nanmax(plain.mse[win][:, honest].mean(axis=0) / base)
+                got = r.mse[win][:, honest].mean(axis=0)
+                ratio = got / base
+                by = sorted((av, k - start) for k, av, j in r.isolations if j == scn.av_ids[liar])
+                sus = sorted(av for k, av, j in r.suspicions if j == scn.av_ids[liar])
+                wrong = [(k, av, j) for k, av, j in r.isolations + r.suspicions if scn.av_ids[liar] not in (av, j)]
+                delay = max((d for _, d in by), default=None)
+                print(
+                    f"  {lie:30s} honest MSE x{np.nanmax(ratio):10.4g} worst, x{np.nanmean(ratio):10.4g} mean; "
+                    f"isolated by {len(by)} AV(s) within {delay} steps of the lie; honest named: {len(wrong)}; "
+                    f"suspected by {len(sus)}; liars {r.liars()}; without the detector x{unprotected:.4g} worst"
+                )
+                if wrong:
+                    print(f"    honest named (step, by, whom): {wrong[:6]}")
+            print(f"  ({time.monotonic() - t0:.0f} s)", flush=True)
     return 0
 
 

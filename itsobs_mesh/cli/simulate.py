@@ -51,6 +51,7 @@ def add_simulate(sub) -> None:
 
 
 def run_simulate(args) -> int:
+    from itsobs_mesh.sim.liar_report import liar_verdict
     from itsobs_mesh.sim.simulate import simulate
 
     scenario = scenario_of(args.scenario, args.steps, args.seed)
@@ -64,11 +65,13 @@ def run_simulate(args) -> int:
 
         record_simulation(result, args.record)
     summary = result.summary()
-    code = EXIT_DIVERGED if summary["diverged"] else 0
+    code, verdict = liar_verdict(summary["liar_records"])  # 5: a liar isolated, 6: one still used
+    if summary["diverged"]:
+        code, verdict = EXIT_DIVERGED, verdict + [diverged_line(summary)]
     if args.json:
         print_json(summary)
-        if code:
-            print(diverged_line(summary), file=sys.stderr)
+        for line in verdict:
+            print(line, file=sys.stderr)
         return code
     print(
         f"Simulated {scenario.name}: {summary['steps']} steps, seed {summary['seed']}, "
@@ -84,12 +87,12 @@ def run_simulate(args) -> int:
         print(f"  isolated: {rec['isolated']} by {rec['av']} from step {rec['step']}")
     for rec in summary["suspected"]:
         print(f"  suspected (still used): {rec['suspected']} by {rec['av']} from step {rec['step']}")
-    if code:
-        print(diverged_line(summary))
+    for line in verdict:
+        print(line)
     return code
 
 
-EXIT_DIVERGED = 3  # simulate: some AV's error diverged (README "Exit codes")
+EXIT_DIVERGED = 3  # simulate: some AV's error diverged (README "Exit codes"; before a liar's 5 and 6)
 
 
 def diverged_line(summary: dict) -> str:

@@ -3,88 +3,136 @@
 The fault-tolerant design certifies single link failures; heavy random loss is another regime.  With
 each arc j→i losing its message independently with probability p at every step (the ``loss`` fault of
 ``delivery.py``), AV i's row of the error dynamics of HDV block h is the closed loop of the network in
-which i hears only the set S ⊆ N_i that arrived (weights renormalised over S, only their readings
-used): Φ_i(S), with P(S) = (1−p)^|S| p^(|N_i|−|S|), independent across AVs.  The error's second
-moment then evolves by the positive linear map
+which i hears only the set S ⊆ N_i that arrived (weights renormalised over S ∪ {i}, only their readings
+used): Φ_i(S) = (I − K_i D_i(S)) [w̃_ij(S) A]_j, with P(S) = (1−p)^|S| p^(|N_i|−|S|), independent across
+AVs.  The error's second moment then evolves by the positive linear map
 
     T(P)_{ii'} = E[Φ_i] P E[Φ_i']ᵀ (i ≠ i'),   T(P)_{ii} = Σ_S P(S) Φ_i(S) P Φ_i(S)ᵀ,
 
 and the jump system is mean-square stable iff ρ(T) < 1 (its noise-driven second moment is then
-bounded).  ``ms_spectral_radius`` computes ρ(T) from T's matrix (power iteration converged too slowly
-near ρ = 1: 1.002 after 400 steps on paper-fig1, where the exact value is 0.9975); at p = 0 it is
-ρ(Φ)² of the nominal design.  Enumerating S
-costs 2^|N_i| closed loops per AV and HDV, so in-degrees above ``MAX_DEGREE`` are refused.
+bounded).  The error dynamics decouple per HDV (the gains are per-HDV block diagonal), so T is one map
+per HDV block of n·m states.  Φ_i(S) touches only the m·(|N_i|+1) states of i and its in-neighbours, so
+its second-moment term is one (m² × (m(|N_i|+1))²) matrix per AV, Σ_S P(S) Φ_i(S) ⊗ Φ_i(S), built in
+one product over the 2^|N_i| heard sets; T is applied as an operator (no (n·m)⁴ matrix) and its
+spectral radius found by Arnoldi iteration (``scipy.sparse.linalg.eigs``; power iteration converged too
+slowly near ρ = 1: 1.002 after 400 steps on paper-fig1, where the exact value is 0.9975).  Small blocks
+(``DENSE_STATES``) build T's matrix and take all its eigenvalues.  At p = 0 ρ(T) = ρ(Φ)² of the nominal
+design.  In-degrees above ``MAX_DEGREE`` are refused (2^|N_i| heard sets).
+
+``max_tolerated_loss`` bisects p for the largest loss rate with ρ(T) < 1 (to ``LOSS_RESOLUTION``; it
+assumes ρ(T) crosses 1 once on [0, 1], which it does on the shipped scenarios, docs/decisions/liars.md).
 """
 
 from __future__ import annotations
 
-from itertools import combinations
-
 import numpy as np
 
 from itsobs_mesh.analysis.decomposition import hdv_blocks
-from itsobs_mesh.design import Design, block_closed_loop
+from itsobs_mesh.design import Design
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario
 
 MAX_DEGREE = 10  # 2^10 heard sets per AV: beyond that the enumeration is refused
-MAX_STATES = 40  # n·m of a block: T is a (n·m)² square matrix
+DENSE_STATES = 8  # n·m of a block up to which T's (n·m)² square matrix is built and all its eigenvalues taken
+LOSS_RESOLUTION = 0.01  # max_tolerated_loss's bisection stops at this width
 
 
-def _rows(scenario: Scenario, design: Design, h: int, p: float) -> tuple[list, list]:
-    """Per AV i: [(P(S), Φ_i(S)), …] over its heard sets S, and E[Φ_i] (rows of block h)."""
-    base = Network.from_scenario(scenario)
-    ids = scenario.av_ids
-    m = scenario.motion_model().m
-    outcomes, means = [], []
-    for i, me in enumerate(ids):
-        nbrs = sorted(u for u, v in base.arcs if v == me and u != me)
-        if len(nbrs) > MAX_DEGREE:
-            raise ValueError(f"{me}: in-degree {len(nbrs)} > {MAX_DEGREE}: too many heard sets to enumerate")
-        rows = []
-        for r in range(len(nbrs) + 1):
-            for S in combinations(nbrs, r):
-                lost = [(u, me) for u in nbrs if u not in S]
-                net = base.without_arcs(lost)
-                Phi = block_closed_loop(hdv_blocks(scenario, design.weights, net)[h], design.gains[:, h])
-                prob = (1.0 - p) ** len(S) * p ** (len(nbrs) - len(S))
-                if prob > 0:
-                    rows.append((prob, Phi[i * m : (i + 1) * m]))
-        outcomes.append(rows)
-        means.append(sum(q * R for q, R in rows))
-    return outcomes, means
+def _local_rows(scenario: Scenario, design: Design, h: int, i: int, nbrs: list[int]) -> np.ndarray:
+    """(2^|N_i|, m, m(|N_i|+1)): Φ_i(S) on the states of (i, *nbrs) for every heard set S (bit t of the
+    index: neighbour t heard), weights renormalised over S ∪ {i} as the AVs do (``graph.renormalise``)."""
+    from itsobs_mesh.graph.network import renormalise
+
+    block = _block(scenario, design, h)
+    m = block.m
+    loc = [i] + nbrs
+    A, K = block.A, design.gains[i, h]
+    CtC = [block.C[j].T @ block.C[j] if block.C[j].shape[0] else np.zeros((m, m)) for j in loc]
+    rows = np.zeros((2 ** len(nbrs), m, m * len(loc)))
+    w_all = block.W[i, loc]
+    for mask in range(2 ** len(nbrs)):
+        keep = np.array([True] + [bool(mask >> t & 1) for t in range(len(nbrs))])
+        w = renormalise(w_all[None], keep[None])[0]
+        D = sum((CtC[t] for t in range(len(loc)) if keep[t]), np.zeros((m, m)))
+        G = np.eye(m) - K @ D
+        for t in range(len(loc)):
+            if keep[t] and w[t] != 0.0:
+                rows[mask, :, t * m : (t + 1) * m] = w[t] * (G @ A)
+    return rows
 
 
-def _second_moment_map(outcomes: list, means: list, m: int):
-    E = np.vstack(means)  # (n m, n m): E[Φ]
+_BLOCKS: list = []  # [(scenario, design, blocks)]: the last design's nominal blocks (one map per HDV and p)
 
-    def T(P: np.ndarray) -> np.ndarray:
-        Q = E @ P @ E.T
-        for i, rows in enumerate(outcomes):
-            sl = slice(i * m, (i + 1) * m)
-            Q[sl, sl] = sum(q * R @ P @ R.T for q, R in rows)
-        return Q
 
-    return T
+def _block(scenario: Scenario, design: Design, h: int):
+    if not (_BLOCKS and _BLOCKS[0][0] is scenario and _BLOCKS[0][1] is design):
+        _BLOCKS[:] = [(scenario, design, hdv_blocks(scenario, design.weights, Network.from_scenario(scenario)))]
+    return _BLOCKS[0][2][h]
+
+
+class _SecondMoment:
+    """T of one HDV block at loss rate p (module docstring), as an operator on vec(P)."""
+
+    def __init__(self, scenario: Scenario, design: Design, h: int, p: float):
+        base = Network.from_scenario(scenario)
+        ids = scenario.av_ids
+        self.m = m = scenario.motion_model().m
+        self.n = n = len(ids)
+        self.d = n * m
+        self.E = np.zeros((self.d, self.d))
+        self.local: list[tuple[np.ndarray, np.ndarray]] = []  # per AV: (state indices, m² × L² map)
+        for i, me in enumerate(ids):
+            nbrs = sorted(ids.index(u) for u, v in base.arcs if v == me and u != me)
+            if len(nbrs) > MAX_DEGREE:
+                raise ValueError(f"{me}: in-degree {len(nbrs)} > {MAX_DEGREE}: too many heard sets to enumerate")
+            rows = _local_rows(scenario, design, h, i, nbrs)
+            heard = np.array([bin(s).count("1") for s in range(rows.shape[0])])
+            q = (1.0 - p) ** heard * p ** (len(nbrs) - heard)
+            sel = np.concatenate([np.arange(j * m, (j + 1) * m) for j in [i] + nbrs])
+            self.E[i * m : (i + 1) * m, sel] = np.einsum("s,sab->ab", q, rows)
+            L = sel.size
+            X = rows.reshape(rows.shape[0], m * L)
+            M = ((X * q[:, None]).T @ X).reshape(m, L, m, L).transpose(0, 2, 1, 3).reshape(m * m, L * L)
+            self.local.append((sel, M))
+
+    def __call__(self, vecP: np.ndarray) -> np.ndarray:
+        P = vecP.reshape(self.d, self.d)
+        Q = self.E @ P @ self.E.T
+        m = self.m
+        for i, (sel, M) in enumerate(self.local):
+            Q[i * m : (i + 1) * m, i * m : (i + 1) * m] = (M @ P[np.ix_(sel, sel)].reshape(-1)).reshape(m, m)
+        return Q.reshape(-1)
+
+    def spectral_radius(self) -> float:
+        dd = self.d * self.d
+        if self.d <= DENSE_STATES:
+            cols = np.column_stack([self(np.eye(1, dd, k)[0]) for k in range(dd)])
+            return float(np.max(np.abs(np.linalg.eigvals(cols))))
+        from scipy.sparse.linalg import LinearOperator, eigs
+
+        op = LinearOperator((dd, dd), matvec=self, dtype=float)
+        start = np.eye(self.d).reshape(-1)  # a positive definite start: T is a positive map
+        vals = eigs(op, k=1, which="LM", v0=start, tol=1e-10, return_eigenvectors=False, maxiter=20 * dd)
+        return float(np.max(np.abs(vals)))
 
 
 def ms_spectral_radius(scenario: Scenario, design: Design, p: float) -> float:
     """ρ(T) of the worst HDV block under i.i.d. loss probability ``p`` on every arc (module docstring);
-    < 1: mean-square stable.  T is built as a (nm)² × (nm)² matrix and its eigenvalues computed, so
-    blocks of more than ``MAX_STATES`` states (n·m) are refused."""
+    < 1: mean-square stable."""
     if not 0.0 <= p <= 1.0:
         raise ValueError(f"loss probability {p} outside [0, 1]")
-    m = scenario.motion_model().m
-    d = len(scenario.avs) * m
-    if d > MAX_STATES:
-        raise ValueError(f"{scenario.name}: a block of {d} states > {MAX_STATES}: T would be {d * d}²")
-    worst = 0.0
-    for h in range(len(scenario.hdvs)):
-        T = _second_moment_map(*_rows(scenario, design, h, p), m)
-        cols = []
-        for k in range(d * d):
-            B = np.zeros(d * d)
-            B[k] = 1.0
-            cols.append(T(B.reshape(d, d)).reshape(-1))
-        worst = max(worst, float(np.max(np.abs(np.linalg.eigvals(np.column_stack(cols))))))
-    return worst
+    return max(_SecondMoment(scenario, design, h, p).spectral_radius() for h in range(len(scenario.hdvs)))
+
+
+def max_tolerated_loss(scenario: Scenario, design: Design) -> float:
+    """The largest i.i.d. loss rate p on every arc (to ``LOSS_RESOLUTION``, rounded down) at which the
+    design is mean-square stable, ρ(T) < 1; 1.0 if it is at p = 1 (every AV alone), 0.0 if not even at
+    p = 0."""
+    if ms_spectral_radius(scenario, design, 0.0) >= 1.0:
+        return 0.0
+    if ms_spectral_radius(scenario, design, 1.0) < 1.0:
+        return 1.0
+    lo, hi = 0.0, 1.0
+    while hi - lo > LOSS_RESOLUTION:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ms_spectral_radius(scenario, design, mid) < 1.0 else (lo, mid)
+    return float(np.floor(lo / LOSS_RESOLUTION) * LOSS_RESOLUTION)

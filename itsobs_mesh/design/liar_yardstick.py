@@ -18,6 +18,49 @@ if TYPE_CHECKING:
 
 
 def liar_yardstick(scenario: Scenario, design: "Design", A: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """``computed_liar_yardstick``, kept in the design cache (``design/cache.py``'s directory, keyed by what
+    it reads of the scenario, the design's weights and gains, and the code): n + 1 steady states are
+    minutes on highway-32, and the detector is on in every run."""
+    import hashlib
+    import os
+    import tempfile
+
+    from itsobs_mesh.design.cache import cache_dir, design_key
+
+    directory = cache_dir()
+    if directory is None:
+        return computed_liar_yardstick(scenario, design, A)
+    h = hashlib.sha256(design_key(scenario, "liar-yardstick").encode())
+    for arr in (design.weights, design.gains, A):
+        h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
+    path = directory / f"yardstick-{h.hexdigest()[:32]}.npz"
+    n = len(scenario.avs)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            sd, isolable = z["sd"], z["isolable"].astype(bool)
+        if isolable.shape == (n,) and (sd.size == 0 or sd.shape[:2] == (n, n)):
+            return (sd if sd.size else None), isolable
+    except (OSError, ValueError, KeyError):
+        pass  # absent or unreadable: recompute and replace it
+    sd, isolable = computed_liar_yardstick(scenario, design, A)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".npz")
+        os.close(fd)
+        try:
+            np.savez(tmp, sd=np.zeros(0) if sd is None else sd, isolable=isolable)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except OSError:
+        pass  # a read-only or full disk costs the next run a recomputation, nothing else
+    return sd, isolable
+
+
+def computed_liar_yardstick(
+    scenario: Scenario, design: "Design", A: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray]:
     """The liar detector's inputs (``estimation/liars.py``): σ of each component of A(x̂_j − x̂_i),
     (n, n, N·m), the largest over the nominal network and every network without one AV whose loss the
     design survives (so an isolation, itself such a loss, does not push honest pairs past it), and

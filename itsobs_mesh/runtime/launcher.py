@@ -781,15 +781,16 @@ def _assemble(result_file: Path, statuses: dict, scn: Scenario, params, spawned,
             # as simulate's: {av: {neighbour: steps its estimate was (partly) not used}} (gate.py)
             "gate_flags": {av: st["gate_flags"] for av, st in sorted(statuses.items()) if st.get("gate_flags")},
             # as simulate's: who isolated (suspected) whom from which step (estimation/liars.py)
-            **_verdicts(statuses),
+            **_verdicts(statuses, scn),
         }
     )
     return RunResult(summary, data["mse"], data["estimates"], data["truth"], statuses)
 
 
-def _verdicts(statuses: dict[str, dict]) -> dict:
-    """The agents' liar-detector verdicts in simulate's shape (``isolated``, ``suspected``, ``liars``)."""
-    from itsobs_mesh.sim.simulate import liars_named
+def _verdicts(statuses: dict[str, dict], scenario: Scenario) -> dict:
+    """The agents' liar-detector verdicts in simulate's shape (``isolated``, ``suspected``, ``liars``,
+    ``liar_records``)."""
+    from itsobs_mesh.sim.liar_report import liar_records, liars_named
 
     out: dict[str, list] = {"isolated": [], "suspected": []}
     verdicts = []
@@ -802,7 +803,7 @@ def _verdicts(statuses: dict[str, dict]) -> dict:
                     verdicts.append((r["step"], av, r["isolated"]))
     for rows in out.values():
         rows.sort(key=lambda r: (r["step"], r["av"]))
-    return {**out, "liars": liars_named(verdicts)}
+    return {**out, "liars": liars_named(verdicts), "liar_records": liar_records(scenario, *out.values())}
 
 
 def topology_certificate(scenario: Scenario, params, net) -> float:
@@ -930,7 +931,9 @@ OVERLOAD_FRACTION = 0.05  # more than this fraction of a realtime run's ticks la
 
 def run_verdict(summary: dict, mse) -> tuple[int, list[str]]:
     """The run's exit code and the lines saying why it is not 0; fills ``summary["diverged"]`` and
-    ``summary["overloaded"]``.  Overload wins: a world behind its clock makes every error meaningless."""
+    ``summary["overloaded"]``.  Overload wins: a world behind its clock makes every error meaningless;
+    then divergence; then a liar (``sim/liar_report.liar_verdict``: 6 still used, 5 isolated)."""
+    from itsobs_mesh.sim.liar_report import liar_verdict
     from itsobs_mesh.sim.metrics import last_phase_unbounded
 
     diverged = last_phase_unbounded(summary.get("phases") or [])  # as simulate's (sim/simulate.py)
@@ -938,7 +941,7 @@ def run_verdict(summary: dict, mse) -> tuple[int, list[str]]:
     late = int(summary.get("world_overruns") or 0)
     overloaded = summary.get("mode") == "realtime" and late > OVERLOAD_FRACTION * steps
     summary["diverged"], summary["overloaded"] = diverged, overloaded
-    lines, code = [], 0
+    code, lines = liar_verdict(summary.get("liar_records") or [])
     if diverged:
         where = [
             f"{ph['start_step']}–{ph['end_step']}"

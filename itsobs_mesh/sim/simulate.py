@@ -20,6 +20,7 @@ from itsobs_mesh.estimation.step import AvStep
 from itsobs_mesh.faults import FaultState, topology_changes
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario
+from itsobs_mesh.sim.liar_report import liar_records, liars_named
 from itsobs_mesh.sim.metrics import hdv_errors, last_phase_unbounded, mse, phases
 from itsobs_mesh.sim.prediction import phase_predictions
 from itsobs_mesh.sim.world import World, initial_estimate
@@ -76,6 +77,8 @@ class SimulationResult:
                 "mse_final": float(finite[-1]) if finite.size else None,
                 "alive_at_end": bool(np.isfinite(col[-1])),
             }
+        isolated = [{"step": k, "av": av, "isolated": j} for k, av, j in self.isolations]
+        suspected = [{"step": k, "av": av, "suspected": j} for k, av, j in self.suspicions]
         return {
             "scenario": self.scenario.name,
             "steps": self.steps,
@@ -90,23 +93,12 @@ class SimulationResult:
             "alarms": [a.to_json() for a in self.alarms],
             "gate_flags": self.gate_flags,
             "gate_peak": self.gate_peak,
-            "isolated": [{"step": k, "av": av, "isolated": j} for k, av, j in self.isolations],
-            "suspected": [{"step": k, "av": av, "suspected": j} for k, av, j in self.suspicions],
+            "isolated": isolated,
+            "suspected": suspected,
             "liars": self.liars(),
+            "liar_records": liar_records(self.scenario, isolated, suspected),
             "liar_peak": self.liar_peak,
         }
-
-
-def liars_named(verdicts) -> list[str]:
-    """From (step, av, neighbour) verdicts: the neighbours named, in step order, by an AV that no
-    verdict of an earlier step named (the one rule of simulate's and run's ``liars``)."""
-    named: set[str] = set()
-    by_step: dict[int, list[tuple[str, str]]] = {}
-    for k, av, j in verdicts:
-        by_step.setdefault(k, []).append((av, j))
-    for k in sorted(by_step):
-        named |= {j for av, j in by_step[k] if av not in named}
-    return sorted(named)
 
 
 def simulate(

@@ -25,7 +25,7 @@ def test_a_hand_started_liar_is_isolated_by_its_neighbours_as_in_simulate(tmp_pa
     design = default_design(scn)
     dfile = tmp_path / "fig1-design.npz"
     save_design(design, dfile, scn)
-    start = design.params(scn, liars=True).settle_steps + 3  # the detector judges after the predicted transient
+    start = 3  # the detector judges from the first step (its threshold follows the initial transient)
     steps = start + 15
     b = scn.av_ids.index("b")
     sim = simulate(

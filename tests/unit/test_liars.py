@@ -39,28 +39,31 @@ def test_disagreement_sd_is_the_pair_covariance_propagated_by_A(load):
     assert np.all(p.disagreement_sd >= nominal) and np.all(p.disagreement_sd >= without_b)
 
 
-def test_the_detector_isolates_beyond_G_sigma_after_it_settled_and_not_after_a_fault():
+def test_the_detector_isolates_beyond_G_sigma_and_judges_nothing_while_its_forecast_waits():
     A = np.eye(2)[None]
     sigma = np.array([[0.0, 0.0], [1.0, 2.0], [1.0, 1.0]])
-    det = LiarDetector(0, A, sigma, settle=1)
+    det = LiarDetector(0, A, sigma)
     assert det.judge(np.zeros(2), {}) == ((), ())
     own = np.zeros(2)
     far = {1: np.array([LIAR_SIGMAS * 1.5, 0.0]), 2: np.zeros(2)}
-    det.calls = 0
-    assert det.judge(own, far) == ((), ())  # still settling
+    assert det.judge(own, far, None) == ((), ())  # the forecast waits out a rejoin: nothing is judged
     assert det.judge(own, {1: np.array([0.0, 1.9 * LIAR_SIGMAS]), 2: np.zeros(2)}) == ((), ())  # inside 2σ·G
-    assert det.peak == pytest.approx(0.95)
-    assert det.judge(own, far) == ((1,), ()) and det.isolated() == (1,) and det.isolated_at[1] == 3
+    assert det.peak == pytest.approx(0.95, rel=1e-5)
+    # the forecast's σ raises the threshold where it is above the floor, never lowers it
+    wide = np.array([[0.0, 0.0], [2.0, 0.5], [0.0, 0.0]])
+    assert det.judge(own, far, wide) == ((), ())
+    assert det.judge(own, far) == ((1,), ()) and det.isolated() == (1,) and det.isolated_at[1] == 5
     assert det.suspended  # one liar per neighbourhood: it stops judging
     assert det.judge(own, {2: np.array([1e9, 0])}) == ((), ())
     det.restart()
     assert det.isolated() == () and not det.suspended
-    det.judge(own, {})
-    det.suspend()
-    assert det.judge(own, far) == ((), ())
     kept = LiarDetector(0, A, sigma, isolable=np.array([True, False, True]))  # 1's loss is not survivable
     assert kept.judge(own, far) == ((), (1,)) and kept.suspected() == (1,) and kept.isolated() == ()
     assert kept.suspended  # its lie is used: the yardstick no longer holds
+    # a component the design fixes (σ = 0) is judged too, beyond rounding
+    exact = LiarDetector(0, A, np.zeros((2, 2)))
+    assert exact.judge(own, {1: np.array([1e-9, 0.0])}) == ((), ())
+    assert exact.judge(own, {1: np.array([1e-3, 0.0])}) == ((1,), ())
 
 
 def _lie(start, liar, value):
@@ -73,24 +76,24 @@ def _lie(start, liar, value):
 def test_an_honest_run_is_exactly_the_certified_observer_and_a_liar_is_isolated_and_named(load):
     s = load("paper-fig1")
     d = default_design(s)
-    settle = d.params(s, liars=True).settle_steps
-    steps = settle + 30
-    on = simulate(s, design=d, steps=steps, isolate=True)
-    off = simulate(s, design=d, steps=steps)
+    steps = 60
+    on = simulate(s, design=d, steps=steps)  # the detector is on by default
+    off = simulate(s, design=d, steps=steps, isolate=False)
     np.testing.assert_array_equal(on.estimates, off.estimates)  # a detector that never fires changes nothing
-    assert on.isolations == () and on.summary()["isolated"] == []
+    assert on.isolations == () and on.summary()["isolated"] == [] and off.liar_peak == {}
     assert 0 < max(on.liar_peak.values()) < 1
-    start = settle + 5
-    lie = simulate(s, design=d, steps=steps, tamper=_lie(start, 1, 20.0), isolate=True)  # +20 on all of b's
-    summary = lie.summary()
     hears_b = {a for a in s.av_ids if a != "b" and d.params(s).hears[s.av_ids.index(a), 1]}
-    by_honest = [r for r in summary["isolated"] if r["av"] != "b"]
-    assert {r["av"] for r in by_honest} == hears_b and hears_b
-    assert all(r["isolated"] == "b" and r["step"] == start for r in by_honest)  # at its first lie, before use
-    assert summary["liars"] == ["b"] and summary["suspected"] == []
-    np.testing.assert_array_equal(lie.estimates[:start], on.estimates[:start])
+    for start in (1, 2, 25):  # from the first message on: the initial transient is judged too
+        lie = simulate(s, design=d, steps=steps, tamper=_lie(start, 1, 20.0))  # +20 on all of b's
+        summary = lie.summary()
+        by_honest = [r for r in summary["isolated"] if r["av"] != "b"]
+        assert {r["av"] for r in by_honest} == hears_b and hears_b
+        assert all(r["isolated"] == "b" and r["step"] == start for r in by_honest)  # at its first lie, before use
+        assert summary["liars"] == ["b"] and summary["suspected"] == []
+        np.testing.assert_array_equal(lie.estimates[:start], on.estimates[:start])
     # c is a critical AV: without it some honest error has no steady state, so it is named, not dropped
-    kept = simulate(s, design=d, steps=steps, tamper=_lie(start, 2, 20.0), isolate=True).summary()
+    start = 25
+    kept = simulate(s, design=d, steps=steps, tamper=_lie(start, 2, 20.0)).summary()
     assert [r for r in kept["isolated"] if r["av"] != "c"] == [] and kept["liars"] == ["c"]
     assert {(r["step"], r["suspected"]) for r in kept["suspected"] if r["av"] != "c"} == {(start, "c")}
 
