@@ -118,3 +118,28 @@ def test_a_run_that_diverged_or_lost_its_clock_says_so_and_exits_non_zero():
     assert code == EXIT_OVERLOADED and s["overloaded"] and "300 of 400" in lines[-1] and "2–301" in lines[-1]
     s = dict(base, phases=calm_phases, mode="lockstep", world_overruns=300)
     assert run_verdict(s, calm)[0] == 0  # lockstep keeps no clock
+
+
+def test_the_result_names_each_liar_says_what_its_cut_would_blind_and_exits_5_or_6(load):
+    from itsobs_mesh.runtime.launcher import run_verdict
+    from itsobs_mesh.sim.liar_report import EXIT_LIAR_ISOLATED, EXIT_LIAR_KEPT, cut_blinds, liar_verdict
+
+    s = load("paper-fig1")
+    d = default_design(s)
+    cut = simulate(s, design=d, steps=40, tamper=_lie(3, 1, 20.0)).summary()
+    (rec,) = cut["liar_records"]
+    assert rec["liar"] == "b" and rec["first_step"] == 3 and not rec["kept"] and rec["cut_blinds"] == {}
+    assert rec["isolated_by"] and "b" not in rec["isolated_by"]
+    code, lines = liar_verdict(cut["liar_records"])
+    assert code == EXIT_LIAR_ISOLATED and lines[0].startswith("LIAR: b isolated from step 3 by ")
+    kept = simulate(s, design=d, steps=40, tamper=_lie(3, 2, 20.0)).summary()
+    (rec,) = kept["liar_records"]
+    assert rec["liar"] == "c" and rec["kept"] and rec["suspected_by"]
+    assert rec["cut_blinds"] == cut_blinds(s, "c") and rec["cut_blinds"]  # c is critical: its cut blinds someone
+    code, lines = liar_verdict(kept["liar_records"])
+    assert code == EXIT_LIAR_KEPT and "still used" in lines[0] and "would lose" in lines[0]
+    # run's verdict: the same codes, after divergence (3) and overload (4)
+    phases = [{"start_step": 1, "end_step": 40, "per_av": {a: {"bounded": True} for a in s.av_ids}}]
+    summary = {"per_av": {a: {} for a in s.av_ids}, "steps": 40, "mode": "lockstep", "phases": phases}
+    assert run_verdict(dict(summary, liar_records=kept["liar_records"]), None)[0] == EXIT_LIAR_KEPT
+    assert run_verdict(dict(summary, liar_records=[]), None) == (0, [])
