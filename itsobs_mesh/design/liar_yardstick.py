@@ -171,14 +171,27 @@ def initial_error_covariance(scenario: Scenario) -> tuple[np.ndarray, ...]:
     return tuple(np.kron(ones, np.outer(x0[h], x0[h])) for h in range(N))
 
 
+def initial_truth_moment(scenario: Scenario) -> np.ndarray:
+    """(N, m, m): E[x_0 x_0ᵀ] per HDV — the stated initial states' outer product, plus the stated prior's
+    covariance when the truth is drawn around them (``sim/world.World``)."""
+    from itsobs_mesh.sim.world import initial_truth
+
+    N, m = len(scenario.hdvs), scenario.motion_model().m
+    x0 = initial_truth(scenario).reshape(N, m)
+    out = np.einsum("ha,hb->hab", x0, x0)
+    if scenario.prior.kind == "stated":
+        out = out + np.diag(np.square(np.asarray(scenario.prior.sigma, dtype=float)))[None]
+    return out
+
+
 REJOIN_DECAY = 1e-16  # a resumed AV's stale error is waited out until ρ^{2k} has shrunk it by this much
 
 
 def rejoin_steps(design: "Design") -> int:
-    """Steps the liar detector waits after an AV resumes before it judges again: its stale error is unknown
-    (the HDVs moved on: not a zero-mean error the recursion can carry; measured 8·10⁵ × Gσ on platoon-16),
-    so it is waited out for as long as the design's slowest mode takes to shrink a mean square by
-    ``REJOIN_DECAY`` (an amplitude 10⁸-fold; fig1: 14,735 steps, platoon-16: 110, highway-32: 314)."""
+    """Steps the liar detector of a process that joins a running run (a restarted agent) waits before it
+    judges: its forecast starts from the prior, not from the run's history, so it waits for as long as the
+    design's slowest mode takes to shrink a mean square by ``REJOIN_DECAY`` (an amplitude 10⁸-fold; fig1:
+    14,735 steps, platoon-16: 110, highway-32: 314)."""
     rho = design.spectral_radius
     if not 0.0 < rho < 1.0:
         return 0

@@ -83,6 +83,7 @@ class Design:
         from itsobs_mesh.design.liar_yardstick import (
             ErrorDynamics,
             initial_error_covariance,
+            initial_truth_moment,
             liar_yardstick,
             rejoin_steps,
         )
@@ -95,6 +96,7 @@ class Design:
             error_dynamics=ErrorDynamics(scenario, self) if sd is not None else None,
             initial_cov=initial_error_covariance(scenario),
             rejoin_steps=rejoin_steps(self),
+            truth_moment=initial_truth_moment(scenario),
         )
 
     def _params(self, scenario: Scenario) -> ObserverParams:

@@ -103,8 +103,7 @@ def disagreement_sd(
         blocks = P.reshape(a, m, a, m).transpose(0, 2, 1, 3)  # [r, s] = P_rs (m, m)
         Pii = blocks[np.arange(a), np.arange(a)]  # (a, m, m)
         S = Pii[:, None] + Pii[None, :] - blocks - blocks.transpose(1, 0, 3, 2)
-        SA = np.einsum("ab,ijbc,dc->ijad", Ah, S, Ah)
-        var = np.clip(np.einsum("ijaa->ija", SA), 0.0, None)
+        var = np.clip(np.sum((Ah @ S) * Ah, axis=-1), 0.0, None)  # the diagonal of A S Aᵀ per pair
         out[np.ix_(alive, alive, np.arange(h * m, (h + 1) * m))] = np.sqrt(var)
     out[np.arange(n), np.arange(n)] = 0.0
     return out
@@ -233,16 +232,19 @@ class DisagreementForecast:
     initial : sequence of numpy.ndarray
         Per HDV the (n·m)² second moment of the step-0 errors (``design.liar_yardstick.initial_error_covariance``).
     rejoin : int
-        Steps judged by nobody after an AV rejoins (``design.liar_yardstick.rejoin_steps``).
+        Steps judged by nobody after the forecast starts mid-run (``design.liar_yardstick.rejoin_steps``).
     start : int
-        The step the forecast starts at; after step 0 (a process that joins a running run) it waits
-        ``rejoin`` steps, as after a rejoin, its recursion started from ``initial``.
+        The step the forecast starts at; after step 0 (a process that joins a running run) it judges
+        nothing for ``rejoin`` steps, its recursion started from ``initial``.
+    truth, Q : sequence of numpy.ndarray
+        Per HDV the second moment of the true state x_0 and the process noise: with them a resumed AV's
+        stale error is carried (:meth:`_resume`); without, nothing is judged for ``rejoin`` steps after it.
 
     One forecast serves every AV of a run (it depends on the step and the faults only): ``simulate`` shares
     one, each agent process keeps its own.
     """
 
-    def __init__(self, dynamics, A: np.ndarray, n: int, initial, rejoin: int, start: int = 0):
+    def __init__(self, dynamics, A: np.ndarray, n: int, initial, rejoin: int, start: int = 0, truth=None, Q=None):
         self.dynamics, self.A, self.n, self.rejoin = dynamics, A, n, int(rejoin)
         self.m = A.shape[1]
         self.P = [np.array(p, dtype=float) for p in initial]
@@ -251,6 +253,13 @@ class DisagreementForecast:
         self.converged = False
         self.wait_until = self.k + self.rejoin if self.k > 0 else -1
         self._sd: np.ndarray | None = None
+        self._sd_silent: frozenset = frozenset()
+        # the truth's second moment X_k = A X_{k-1} Aᵀ + Q (when given), and per silent AV the step it went
+        # silent at with X of the step before (its last estimate's)
+        self.X = None if truth is None or Q is None else np.array(truth, dtype=float)
+        self.Q = None if Q is None else np.asarray(Q, dtype=float)
+        self._silent_since: dict[str, tuple[int, np.ndarray | None]] = {}
+        self._resumed: set[tuple[str, int]] = set()
 
     def advance(self, k: int, topology_of) -> None:
         """Carry P to step ``k`` (``topology_of(step)`` → the :data:`Topology` of that step)."""
@@ -262,27 +271,64 @@ class DisagreementForecast:
         """(n, n, N·m): σ of A(e_j − e_i) for judging step ``k`` (the errors of step k−1); None while waiting
         out a rejoin."""
         self.advance(k - 1, topology_of)
-        if self.k < self.wait_until or _rejoins(self.topology, topology_of(k)):
-            return None  # (a stale estimate arrives at the step its AV rejoins: not judged either)
-        if self._sd is None:
-            alive = np.array([i for i in range(self.n) if i not in self._silent_index()], dtype=int)
+        nxt = topology_of(k)
+        if _rejoins(self.topology, nxt):  # a stale estimate arrives at step k: carried in P_{k-1}, or waited out
+            if self.X is None:
+                return None
+            self._resume(nxt, k)
+        if self.k < self.wait_until:
+            return None
+        if self._sd is None or self._sd_silent != nxt[0]:  # the AVs that send at step k
+            ids = getattr(self.dynamics, "av_ids", ())
+            quiet = {ids.index(a) for a in nxt[0] if a in ids}
+            alive = np.array([i for i in range(self.n) if i not in quiet], dtype=int)
             sel = self._sel(alive)
             self._sd = disagreement_sd(self.A, [P[np.ix_(sel, sel)] for P in self.P], self.n, alive)
+            self._sd_silent = nxt[0]
         return self._sd
-
-    def _silent_index(self) -> set[int]:
-        ids = getattr(self.dynamics, "av_ids", None)
-        if ids is None:
-            return set()
-        return {ids.index(a) for a in self.topology[0] if a in ids}
 
     def _sel(self, alive: np.ndarray) -> np.ndarray:
         m = self.m
         return (alive[:, None] * m + np.arange(m)).ravel()
 
+    def _resume(self, topology: Topology, k: int) -> None:
+        """AVs silent before step ``k`` and back at it with their stale estimate x̂_{r,k0-1} (silent from step
+        k0): its error at step k−1 is its error of step k0−1 plus the HDVs' displacement D = x_{k-1} −
+        x_{k0-1} = (A^d − I) x_{k0-1} + Σ_s A^s w, d = k − k0, whose second moment (A^d − I) X (A^d − I)ᵀ +
+        Σ_s A^s Q A^sᵀ is added to its block of P_{k-1}; its cross terms with the others (stale) are zeroed."""
+        ids = getattr(self.dynamics, "av_ids", ())
+        m = self.m
+        for r in self.topology[0] - topology[0] - topology[2]:
+            if (r, k) in self._resumed or r not in ids:
+                continue
+            self._resumed.add((r, k))
+            k0, X0 = self._silent_since.pop(r, (k, None))
+            d = k - k0
+            i = ids.index(r)
+            sl = slice(i * m, (i + 1) * m)
+            for h, P in enumerate(self.P):
+                A = self.A[h]
+                Ad, noise = np.eye(m), np.zeros((m, m))
+                for _ in range(d):
+                    noise = A @ noise @ A.T + self.Q[h]
+                    Ad = A @ Ad
+                G = Ad - np.eye(m)
+                drift = G @ X0[h] @ G.T if X0 is not None else np.zeros((m, m))
+                stale = P[sl, sl] + drift + noise
+                P[sl, :] = 0.0
+                P[:, sl] = 0.0
+                P[sl, sl] = stale
+            self.converged, self._sd = False, None
+
     def _step(self, topology: Topology) -> None:
+        if self.X is not None:
+            if _rejoins(self.topology, topology):
+                self._resume(topology, self.k)
+            for r in topology[0] - self.topology[0]:
+                self._silent_since[r] = (self.k, self.X.copy())  # X_{k-1}: its last estimate's step
+            self.X = np.einsum("hab,hbc,hdc->had", self.A, self.X, self.A) + self.Q
         if topology != self.topology:
-            if _rejoins(self.topology, topology):  # someone rejoined: its stale error is waited out
+            if self.X is None and _rejoins(self.topology, topology):  # a stale error is waited out
                 self.wait_until = self.k + self.rejoin
             self.topology, self.converged, self._sd = topology, False, None
         if self.converged:
@@ -300,3 +346,19 @@ class DisagreementForecast:
             self.P[h][np.ix_(sel, sel)] = Pn
         self._sd = None
         self.converged = change < CONVERGED_TOL
+
+
+def forecast_of(params, start: int = 0) -> DisagreementForecast | None:
+    """The forecast of ``params`` (``ObserverParams`` with the detector's fields, else None) from ``start``."""
+    if params.error_dynamics is None or params.initial_cov is None:
+        return None
+    return DisagreementForecast(
+        params.error_dynamics,
+        params.A,
+        params.n,
+        params.initial_cov,
+        params.rejoin_steps,
+        start,
+        truth=params.truth_moment,
+        Q=params.process_noise,
+    )

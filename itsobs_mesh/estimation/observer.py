@@ -57,6 +57,7 @@ class ObserverParams:
     error_dynamics: object | None = field(default=None, repr=False, compare=False)
     initial_cov: tuple | None = field(default=None, repr=False, compare=False)
     rejoin_steps: int = 0
+    truth_moment: np.ndarray | None = field(default=None, repr=False, compare=False)  # (N, m, m) E[x_0 x_0ᵀ]
 
     @property
     def n(self) -> int:

@@ -46,7 +46,7 @@ from typing import Mapping
 import numpy as np
 
 from itsobs_mesh.estimation.gate import NeighbourGate
-from itsobs_mesh.estimation.liars import DisagreementForecast, LiarDetector
+from itsobs_mesh.estimation.liars import DisagreementForecast, LiarDetector, forecast_of
 from itsobs_mesh.estimation.observer import Measurement, ObserverParams, StepPlans
 
 
@@ -133,7 +133,7 @@ class AvStep:
         if st.liars is None or p.error_dynamics is None or p.initial_cov is None:
             return
         if st.forecast is None:  # a process of its own: a forecast of its own, from the step it starts at
-            st.forecast = DisagreementForecast(p.error_dynamics, p.A, p.n, p.initial_cov, p.rejoin_steps, max(k - 1, 0))
+            st.forecast = forecast_of(p, max(k - 1, 0))
         sd = st.forecast.sd(k, topology_of)
         st.forecast_row = None if sd is None else sd[self.i]
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from itsobs_mesh.analysis.alarms import Alarm, AlarmTracker
 from itsobs_mesh.design import Design, default_design
-from itsobs_mesh.estimation.liars import NOMINAL, DisagreementForecast, step_topology
+from itsobs_mesh.estimation.liars import NOMINAL, forecast_of, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
 from itsobs_mesh.faults import FaultState, topology_changes
@@ -136,11 +136,8 @@ def simulate(
     deadline_ms = scenario.dt * 1000.0
 
     est: dict[int, np.ndarray] = {i: initial_estimate(scenario) for i in range(n)}
-    forecast = (  # the liar detectors' error covariance forecast: one for the run, it depends on the faults only
-        DisagreementForecast(params.error_dynamics, params.A, n, params.initial_cov, params.rejoin_steps)
-        if isolate and params.error_dynamics is not None and params.initial_cov is not None
-        else None
-    )
+    # the liar detectors' error covariance forecast: one for the run, it depends on the faults only
+    forecast = forecast_of(params) if isolate else None
     avs = [AvStep(params, i, gate, isolate, forecast) for i in range(n)]
     topologies: dict[int, tuple] = {}  # the network of each step, as the forecast reads it (liars.step_topology)
     isolations: list[tuple[int, str, str]] = []

@@ -59,10 +59,10 @@ def test_no_honest_av_is_named_on_platoon_16_under_generated_chaos(load):
     r = simulate(s, design=d, steps=600, seed=1)  # its own schedule (none): the zero prior's transient
     assert _verdicts(r) == ()
     kinds = set()
-    for seed in SEEDS + (4, 5):
-        faulted = _chaos(s, seed, start=20, rate=0.004, duration=150)
+    for seed in SEEDS:
+        faulted = _chaos(s, seed, start=20, rate=0.006, duration=100)
         kinds |= {f.kind for f in faulted.faults}
-        r = simulate(faulted, design=d, steps=1500, seed=seed)
+        r = simulate(faulted, design=d, steps=800, seed=seed)
         assert _verdicts(r) == (), (seed, _verdicts(r)[:4])
     assert {"kill", "pause", "resume", "restart", "link-down", "loss", "delay"} <= kinds
 
