@@ -24,6 +24,12 @@ def add_design(sub) -> None:
         "gains until every tolerated failure is stable; full: a tighter optimum redesigned for those failures",
     )
     p.add_argument("--no-faults", action="store_true", help="do not check or design for single failures")
+    p.add_argument(
+        "--loss-rate",
+        action="store_true",
+        help="also the largest i.i.d. loss rate on every arc the design tolerates in mean square "
+        "(design/arc_loss.py; seconds on paper-fig1, minutes on highway-32)",
+    )
     p.add_argument("-o", "--output", metavar="FILE", help="save the design (.npz) for `simulate/run --design FILE`")
     add_json(p)
     p.set_defaults(func=run_design)
@@ -43,6 +49,9 @@ def run_design(args) -> int:
         )
         bar(0, 1, "report and single failures")
         report = design_report(scenario, design, with_faults=not args.no_faults)
+        if args.loss_rate:
+            bar(0, 1, "largest tolerated loss rate (mean square)")
+            report["max_tolerated_loss"] = _loss_rate(scenario, design)
         bar(1, 1)
     if args.output:
         save_design(design, args.output, scenario)
@@ -75,6 +84,24 @@ def run_design(args) -> int:
             state = "certified" if c["certified"] else "NOT STABLE"
             extra = f" — {c['reason']}" if c["reason"] else ""
             print(f"    {c['fault']:24s} ρ = {c['spectral_radius']:.6f} {state:10s} MSE max {fmt(c['mse_max'])}{extra}")
+    loss = report.get("max_tolerated_loss")
+    if loss is not None:
+        if loss["p"] is None:
+            print(f"  i.i.d. arc loss: not checked ({loss['reason']})")
+        else:
+            print(
+                f"  i.i.d. arc loss: mean-square stable up to p = {loss['p']:.2f} on every arc "
+                f"(ρ of the second-moment map < 1, to {loss['resolution']})"
+            )
     if args.output:
         print(f"  saved to {args.output}")
     return 0 if design.stable else 1
+
+
+def _loss_rate(scenario, design) -> dict:
+    from itsobs_mesh.design.arc_loss import LOSS_RESOLUTION, max_tolerated_loss
+
+    try:
+        return {"p": max_tolerated_loss(scenario, design), "resolution": LOSS_RESOLUTION, "reason": ""}
+    except ValueError as exc:  # an in-degree too large to enumerate its heard sets
+        return {"p": None, "resolution": LOSS_RESOLUTION, "reason": str(exc)}
