@@ -6,8 +6,8 @@ one nearest the middle of the scenario's order) sending, from that step on, its 
 on every velocity; a velocity drift of 0.01 m/s per step; +1 m on every position; +500 on every
 component.  Starts: ``1`` (its first message: inside the initial transient), ``settled`` (the step after
 the design's predicted initial transient, ``design.liar_yardstick.initial_transient_steps``), ``fault``
-(the step right after a tolerated link failure, not one of the liar's, injected at step
-``--fault-at``; the honest run then has that fault too).  Printed per lie: the honest AVs' mean MSE over the last
+(the step right after a tolerated link failure, not one of the liar's and one after which the design
+still survives the liar's loss, injected at step ``--fault-at``; the honest run then has that fault too).  Printed per lie: the honest AVs' mean MSE over the last
 ``--window`` steps divided by the honest run's over the same steps (worst honest AV, and the mean), who
 isolated the liar and how many steps after the lie began, and whether anyone honest was isolated.
 The honest run's line gives its isolations (false alarms: must be 0) and the largest |δ|/(Gσ) seen.
@@ -55,11 +55,13 @@ def lies(model, start: int) -> dict:
     }
 
 
-def _link_fault(scn, liar: str, at: int):
-    """A tolerated link failure that does not touch the liar, as a FaultSpec at step ``at``."""
-    for f, _ in tolerated_failure_networks(scn):
-        if f.kind == "link" and liar not in f.target:
-            return FaultSpec(at, "link-down", tuple(f.target), direction="both" if not f.directed else "forward")
+def _link_fault(scn, params, liar: str, at: int):
+    """A tolerated link failure that does not touch the liar, preferably one after which the design still
+    survives the liar's loss (else it is only named: see docs/decisions/liars.md), as a FaultSpec at ``at``."""
+    links = [f for f, _ in tolerated_failure_networks(scn) if f.kind == "link" and liar not in f.target]
+    keep = [f for f in links if params.error_dynamics.survives(frozenset({liar}), frozenset(f.arcs))]
+    for f in keep or links:  # none: the first, after which the liar can only be named
+        return FaultSpec(at, "link-down", tuple(f.target), direction="forward" if f.directed else "both")
     return None
 
 
@@ -88,7 +90,7 @@ def main(argv=None) -> int:
             elif when == "settled":
                 start = initial_transient_steps(base_scn, design) + 1
             else:
-                fault = _link_fault(base_scn, base_scn.av_ids[liar], a.fault_at)
+                fault = _link_fault(base_scn, params, base_scn.av_ids[liar], a.fault_at)
                 if fault is None:
                     print(f"{name}: no tolerated link failure without the liar: --when fault skipped")
                     continue

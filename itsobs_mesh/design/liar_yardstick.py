@@ -155,6 +155,19 @@ class ErrorDynamics:
         self._cache[key] = out
         return out
 
+    def survives(self, silent: frozenset, blocked: frozenset) -> bool:
+        """The design's error dynamics on the network without ``silent`` and ``blocked`` are stable in every
+        HDV block (ρ < 1): the loss the liar detector would add is one the design survives there."""
+        key = ("survives", silent, blocked)
+        hit = self._cache.get(key)
+        if hit is None:
+            hit = all(
+                Phi.size == 0 or float(np.max(np.abs(np.linalg.eigvals(Phi)))) < 1.0
+                for _, Phi, _ in self.of(silent, blocked)
+            )
+            self._cache[key] = hit
+        return hit
+
 
 def initial_error_covariance(scenario: Scenario) -> tuple[np.ndarray, ...]:
     """Per HDV the joint (n·m)² second moment of the step-0 errors e_{i,0} = x̂_0 − x_0: every AV starts from

@@ -162,13 +162,18 @@ class LiarDetector:
         return tuple(int(j) for j in np.flatnonzero(self.suspected_at >= 0))
 
     def judge(
-        self, own: np.ndarray, heard: Mapping[int, np.ndarray], forecast: np.ndarray | None | bool = True
+        self,
+        own: np.ndarray,
+        heard: Mapping[int, np.ndarray],
+        forecast: np.ndarray | None | bool = True,
+        survives=None,
     ) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """Judge this step's ``heard`` = {j: x̂_{j,k-1}} against ``own`` = x̂_{me,k-1}; returns the
         neighbours isolated and those newly suspected at this step (neither is judged again).
         ``forecast``: (n, N·m) the forecast σ of row ``me`` for this step (the threshold is the larger of
         it and the floor ``sigma``), None while the forecast waits out a rejoin (nothing is judged), True:
-        the floor alone."""
+        the floor alone.  ``survives(j)``: whether the design survives losing j on the network of this step
+        (``DisagreementForecast.survives``; after a fault it may not); None: ``isolable``."""
         self.calls += 1
         js = [j for j in heard if j != self.me and self.isolated_at[j] < 0 and self.suspected_at[j] < 0]
         if not js or self.suspended or forecast is None:
@@ -182,8 +187,9 @@ class LiarDetector:
         q = np.abs(delta) / (self.sigmas * sd + ROUNDING_TOL * (1.0 + np.abs(own_pred)))  # > 1: outside
         worst = q.max(axis=1)
         out = [j for j, w in zip(js, worst) if not w <= 1.0]  # (NaN is outside too)
-        new = tuple(j for j in out if self.isolable[j])
-        sus = tuple(j for j in out if not self.isolable[j])
+        ok = {j: (self.isolable[j] if survives is None else survives(j)) for j in out}
+        new = tuple(j for j in out if ok[j])
+        sus = tuple(j for j in out if not ok[j])
         self.isolated_at[list(new)] = self.calls
         self.suspected_at[list(sus)] = self.calls
         if out:  # one liar per neighbourhood; a kept liar's lie is averaged in (module docstring)
@@ -254,6 +260,7 @@ class DisagreementForecast:
         self.wait_until = self.k + self.rejoin if self.k > 0 else -1
         self._sd: np.ndarray | None = None
         self._sd_silent: frozenset = frozenset()
+        self._judged: Topology | None = None
         # the truth's second moment X_k = A X_{k-1} Aᵀ + Q (when given), and per silent AV the step it went
         # silent at with X of the step before (its last estimate's)
         self.X = None if truth is None or Q is None else np.array(truth, dtype=float)
@@ -272,6 +279,7 @@ class DisagreementForecast:
         out a rejoin."""
         self.advance(k - 1, topology_of)
         nxt = topology_of(k)
+        self._judged = nxt
         if _rejoins(self.topology, nxt):  # a stale estimate arrives at step k: carried in P_{k-1}, or waited out
             if self.X is None:
                 return None
@@ -286,6 +294,13 @@ class DisagreementForecast:
             self._sd = disagreement_sd(self.A, [P[np.ix_(sel, sel)] for P in self.P], self.n, alive)
             self._sd_silent = nxt[0]
         return self._sd
+
+    def survives(self, j: int) -> bool:
+        """Whether the design survives losing AV j on the network of the step last judged (every HDV
+        block's error dynamics stable without it; ``ErrorDynamics.survives``)."""
+        ids = getattr(self.dynamics, "av_ids", ())
+        topo = self._judged if self._judged is not None else self.topology
+        return bool(self.dynamics.survives(topo[0] | {ids[j]}, topo[1]))
 
     def _sel(self, alive: np.ndarray) -> np.ndarray:
         m = self.m

@@ -193,7 +193,8 @@ class AvStep:
         st.last_isolated = st.last_suspected = ()
         if st.liars is not None:
             if own is not None:
-                st.last_isolated, st.last_suspected = st.liars.judge(own, heard, st.forecast_row)
+                survives = None if st.forecast is None or st.forecast_row is True else st.forecast.survives
+                st.last_isolated, st.last_suspected = st.liars.judge(own, heard, st.forecast_row, survives)
             out = st.liars.isolated()
             if out:  # an isolated neighbour is not heard: neither its estimate nor its reading
                 heard = {j: x for j, x in heard.items() if j not in out}
