@@ -197,14 +197,14 @@ def initial_truth_moment(scenario: Scenario) -> np.ndarray:
     return out
 
 
-REJOIN_DECAY = 1e-16  # a resumed AV's stale error is waited out until ρ^{2k} has shrunk it by this much
+REJOIN_DECAY = 1e-16  # after a resume, ρ^{2k} shrinks what the forecast does not model by this much
 
 
 def rejoin_steps(design: "Design") -> int:
-    """Steps the liar detector of a process that joins a running run (a restarted agent) waits before it
-    judges: its forecast starts from the prior, not from the run's history, so it waits for as long as the
-    design's slowest mode takes to shrink a mean square by ``REJOIN_DECAY`` (an amplitude 10⁸-fold; fig1:
-    14,735 steps, platoon-16: 110, highway-32: 314)."""
+    """Steps the liar detector waits after an AV resumes (the neighbour gate drops its stale estimate at some
+    receivers only, ``estimation/liars.py``) and in a process that joins a running run (its forecast starts
+    from the prior, not the run's history): as long as the design's slowest mode takes to shrink a mean
+    square by ``REJOIN_DECAY`` (an amplitude 10⁸-fold; fig1: 14,735 steps, platoon-16: 110, highway-32: 314)."""
     rho = design.spectral_radius
     if not 0.0 < rho < 1.0:
         return 0

@@ -1,4 +1,4 @@
-"""Isolating a lying neighbour: model-propagated consistency of neighbours' estimates (docs/design.md §5).
+"""Isolating a lying neighbour: model-propagated consistency of neighbours' estimates (docs/design.md §10).
 
 The neighbour gate (``gate.py``) judges a neighbour's estimate by the sensor readings AV i holds, so a
 lie about what those readings do not measure (a velocity, an HDV nobody near i senses) passes it.  This
@@ -32,10 +32,11 @@ would leave some honest error without a steady state).
 
 A restarted AV starts from its neighbours' estimates: at that step its row of Φ mixes only what it
 heard (``ErrorDynamics.of``'s ``restarted``), so the recursion carries it.  A resumed AV brings a stale
-error that is not a zero-mean one the recursion could carry (the HDVs moved on): after it the forecast
-judges nothing for ``rejoin`` steps (``design.liar_yardstick.rejoin_steps``: until the design's slowest
-mode has shrunk an amplitude 10⁸-fold); the recursion goes on meanwhile (carrying every other change),
-with the resumed AV's covariance of before its pause.
+estimate: its block of P gets the HDVs' displacement over the pause (:meth:`DisagreementForecast._resume`),
+but the neighbour gate drops that estimate at some receivers and not at others (measured on platoon-16:
+five of six dropped it, the sixth then disagreed with them by 300 σ), which Φ does not model; so after a
+resume the forecast judges nothing for ``rejoin`` steps (``design.liar_yardstick.rejoin_steps``: until the
+design's slowest mode has shrunk an amplitude 10⁸-fold), the recursion going on meanwhile.
 
 Why immediate, not over a window: a lie that is used once is averaged into AV i's estimate and then
 into everyone's, and the contaminated honest AVs then disagree with their other neighbours too.  A
@@ -54,7 +55,7 @@ Attacker model (docs/decisions/liars.md): any number of AVs may send any well-fo
 their own key (the codec rejects the malformed); each honest AV judges its in-neighbours only and stops
 judging after its first verdict (one liar per neighbourhood).  What a liar cannot hide is a lie larger
 than G σ in one component, from step 1 on; what is not caught: lies in its readings (y and R are its own
-claim; the gate's limit too), lies kept below G σ, lies within ``rejoin`` steps of a rejoin.  The honest
+claim; the gate's limit too), lies kept below G σ, lies within ``rejoin`` steps of a resume.  The honest
 AVs stay on a stable observer when the isolated set is a failure the design tolerates (one AV for a
 fault-tolerant design).
 
@@ -244,7 +245,7 @@ class DisagreementForecast:
         nothing for ``rejoin`` steps, its recursion started from ``initial``.
     truth, Q : sequence of numpy.ndarray
         Per HDV the second moment of the true state x_0 and the process noise: with them a resumed AV's
-        stale error is carried (:meth:`_resume`); without, nothing is judged for ``rejoin`` steps after it.
+        stale error is carried (:meth:`_resume`); either way nothing is judged for ``rejoin`` steps after it.
 
     One forecast serves every AV of a run (it depends on the step and the faults only): ``simulate`` shares
     one, each agent process keeps its own.
@@ -280,10 +281,10 @@ class DisagreementForecast:
         self.advance(k - 1, topology_of)
         nxt = topology_of(k)
         self._judged = nxt
-        if _rejoins(self.topology, nxt):  # a stale estimate arrives at step k: carried in P_{k-1}, or waited out
-            if self.X is None:
-                return None
-            self._resume(nxt, k)
+        if _rejoins(self.topology, nxt):  # a stale estimate arrives at step k: carried in P_{k-1} and waited out
+            if self.X is not None:
+                self._resume(nxt, k)
+            return None
         if self.k < self.wait_until:
             return None
         if self._sd is None or self._sd_silent != nxt[0]:  # the AVs that send at step k
@@ -343,7 +344,7 @@ class DisagreementForecast:
                 self._silent_since[r] = (self.k, self.X.copy())  # X_{k-1}: its last estimate's step
             self.X = np.einsum("hab,hbc,hdc->had", self.A, self.X, self.A) + self.Q
         if topology != self.topology:
-            if self.X is None and _rejoins(self.topology, topology):  # a stale error is waited out
+            if _rejoins(self.topology, topology):  # a stale error is waited out (module docstring)
                 self.wait_until = self.k + self.rejoin
             self.topology, self.converged, self._sd = topology, False, None
         if self.converged:
