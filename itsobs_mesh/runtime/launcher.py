@@ -803,7 +803,8 @@ def _verdicts(statuses: dict[str, dict], scenario: Scenario) -> dict:
                     verdicts.append((r["step"], av, r["isolated"]))
     for rows in out.values():
         rows.sort(key=lambda r: (r["step"], r["av"]))
-    return {**out, "liars": liars_named(verdicts), "liar_records": liar_records(scenario, *out.values())}
+    kept = [(r["step"], r["av"], r["suspected"]) for r in out["suspected"]]
+    return {**out, "liars": liars_named(verdicts, kept), "liar_records": liar_records(scenario, *out.values())}
 
 
 def topology_certificate(scenario: Scenario, params, net) -> float:

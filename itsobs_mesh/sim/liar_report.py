@@ -12,14 +12,20 @@ EXIT_LIAR_ISOLATED = 5  # a liar was named and every verdict on it isolated it: 
 EXIT_LIAR_KEPT = 6  # a liar was named that the design cannot lose: it is still used (its cut would blind someone)
 
 
-def liars_named(verdicts) -> list[str]:
+def liars_named(verdicts, kept=()) -> list[str]:
     """From (step, av, neighbour) verdicts: the neighbours named, in step order, by an AV that no
-    verdict of an earlier step named (the one rule of simulate's and run's ``liars``)."""
+    verdict of an earlier step named (the one rule of simulate's and run's ``liars``).  ``kept``: the
+    verdicts among them that are suspicions (the liar still used): from the step after the first of them
+    nothing more is named — its lie is averaged into honest estimates, which then disagree with each other
+    (measured: fig1's honest c and d name each other one step after b is kept)."""
     named: set[str] = set()
     by_step: dict[int, list[tuple[str, str]]] = {}
     for k, av, j in verdicts:
         by_step.setdefault(k, []).append((av, j))
+    first_kept = min((k for k, _, _ in kept), default=None)
     for k in sorted(by_step):
+        if first_kept is not None and k > first_kept:
+            break
         named |= {j for av, j in by_step[k] if av not in named}
     return sorted(named)
 
@@ -38,10 +44,10 @@ def cut_blinds(scenario: Scenario, liar: str) -> dict[str, list[str]]:
 def liar_records(scenario: Scenario, isolated: list[dict], suspected: list[dict]) -> list[dict]:
     """Per liar named (``liars_named``): {liar, first_step, isolated_by, suspected_by, kept, cut_blinds}.
     ``isolated``/``suspected`` are the result's rows ({step, av, isolated|suspected})."""
-    verdicts = [(r["step"], r["av"], r["isolated"]) for r in isolated]
-    verdicts += [(r["step"], r["av"], r["suspected"]) for r in suspected]
+    kept = [(r["step"], r["av"], r["suspected"]) for r in suspected]
+    verdicts = [(r["step"], r["av"], r["isolated"]) for r in isolated] + kept
     out = []
-    for liar in liars_named(verdicts):
+    for liar in liars_named(verdicts, kept):
         iso = sorted({r["av"] for r in isolated if r["isolated"] == liar and r["av"] != liar})
         sus = sorted({r["av"] for r in suspected if r["suspected"] == liar and r["av"] != liar})
         first = min(k for k, av, j in verdicts if j == liar and av != liar)

@@ -50,7 +50,7 @@ class SimulationResult:
     def liars(self) -> list[str]:
         """The AVs isolated or suspected, in step order, by an AV not named so far (a liar's own later
         verdicts do not count: the honest AVs it judges run a network the yardstick does not describe)."""
-        return liars_named(self.isolations + self.suspicions)
+        return liars_named(self.isolations + self.suspicions, self.suspicions)
 
     def diverged(self) -> list[str]:
         """AVs whose error is growing at the end of the run: their last phase is judged unbounded on its own
