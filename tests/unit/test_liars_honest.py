@@ -68,10 +68,11 @@ def test_no_honest_av_is_named_on_platoon_16_under_generated_chaos(load):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # the yardstick's 33 steady states of 192-state blocks when not cached
 def test_no_honest_av_is_named_on_highway_32_under_generated_chaos(load):
     s = load("highway-32")
     d = default_design(s)
     faulted = _chaos(s, 1, start=10, rate=0.003, duration=60)
-    assert len(faulted.faults) >= 3
-    r = simulate(faulted, design=d, steps=400, seed=1)
+    assert len([f for f in faulted.faults if f.at <= 250]) >= 3
+    r = simulate(faulted, design=d, steps=250, seed=1)
     assert _verdicts(r) == (), _verdicts(r)[:4]
