@@ -237,6 +237,7 @@ def add_agent(sub) -> None:
         help="experiments: play a compromised vehicle, publishing estimate + OFFSET from FROM_STEP on "
         "(as simulate's tamper; its neighbours' gates should contain it)",
     )
+    add_isolate(p)
     p.set_defaults(func=run_agent_command)
 
 
@@ -261,6 +262,7 @@ def run_agent_command(args) -> int:
             join_timeout=args.join_timeout,
             world_timeout=WORLD_TIMEOUT_S if args.world_timeout is None else args.world_timeout,
             tamper=tamper,
+            isolate=args.isolate,
         )
     except ValueError as exc:
         print(f"itsobs-mesh agent {args.av_id}: error: {exc}", file=sys.stderr)

@@ -342,7 +342,8 @@ def test_an_agent_started_by_hand_joins_the_run(reference, tmp_path):
 def test_a_compromised_vehicle_is_gated_exactly_as_in_simulate(reference, tmp_path):
     """AV b runs as a compromised vehicle (``agent --tamper 40 500``: estimate + 500 m from step 40).
     Its neighbours' gates flag it and the honest AVs' estimates equal simulate's with the same
-    tamper — the gate is one implementation (gate.py) on both sides."""
+    tamper — the gate is one implementation (gate.py) on both sides.  The liar detector (on by default)
+    would isolate b before any gate saw it, so this run is without it (``isolate=False``)."""
     from itsobs_mesh.design import save_design
 
     design, _ = reference
@@ -350,7 +351,9 @@ def test_a_compromised_vehicle_is_gated_exactly_as_in_simulate(reference, tmp_pa
     dfile = tmp_path / "fig1-design.npz"
     save_design(design, dfile, scn)
     b = scn.av_ids.index("b")
-    sim = simulate(scn, design=design, steps=STEPS, tamper=lambda k, j, x: x + 500.0 if (j == b and k >= 40) else x)
+    sim = simulate(
+        scn, design=design, steps=STEPS, tamper=lambda k, j, x: x + 500.0 if (j == b and k >= 40) else x, isolate=False
+    )
     assert sim.gate_flags["c"]["b"] > 0
     hand: list[subprocess.Popen] = []
 
@@ -376,6 +379,7 @@ def test_a_compromised_vehicle_is_gated_exactly_as_in_simulate(reference, tmp_pa
                     "--tamper",
                     "40",
                     "500",
+                    "--no-isolate",
                 ],
                 env=env,
                 stdout=subprocess.DEVNULL,
@@ -385,7 +389,14 @@ def test_a_compromised_vehicle_is_gated_exactly_as_in_simulate(reference, tmp_pa
 
     try:
         res = run_scenario(
-            FIG1, steps=STEPS, design=dfile, external=["b"], on_started=start_b, join_timeout=60, run_timeout=120
+            FIG1,
+            steps=STEPS,
+            design=dfile,
+            external=["b"],
+            on_started=start_b,
+            join_timeout=60,
+            run_timeout=120,
+            isolate=False,
         )
         assert hand[0].wait(15) == 0
     finally:

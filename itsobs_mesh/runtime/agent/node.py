@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent.core import AgentCore, CoreConfig, Log, Publish, PublishFinal
@@ -209,7 +210,8 @@ def run_agent(
             from itsobs_mesh.scenario import load_scenario
 
             scenario = load_scenario(options.scenario)
-            setup = AgentSetup.from_scenario(scenario, load_params(scenario, options.design))
+            params = load_params(scenario, options.design, liars=options.isolate)
+            setup = replace(AgentSetup.from_scenario(scenario, params), isolate=options.isolate)
         keys = Keys(options.run or setup.name)
         config = CoreConfig(
             stall_timeout=options.stall_timeout,

@@ -109,6 +109,8 @@ class AgentOptions:
         how long the world may stay unreachable mid-run.
     tamper : tuple[int, float] | None
         Experiments: (from step, offset) — publish estimate + offset, a compromised vehicle.
+    isolate : bool
+        Run the liar detector (``--no-isolate``: without; a launcher-started agent takes its setup's).
     """
 
     av_id: str
@@ -125,6 +127,7 @@ class AgentOptions:
     join_timeout: float = 120.0
     world_timeout: float = WORLD_TIMEOUT_S
     tamper: tuple[int, float] | None = None
+    isolate: bool = True
 
     def __post_init__(self) -> None:
         for name in ("stall_timeout", "join_timeout", "world_timeout"):
