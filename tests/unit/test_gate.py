@@ -130,9 +130,9 @@ def test_a_wild_neighbour_is_flagged_and_its_influence_bounded(load):
     steps, at = 1500, 800
     ids = s.av_ids
     b = ids.index("b")
-    nominal = simulate(s, design=d, steps=steps)
-    gated = simulate(s, design=d, steps=steps, tamper=_wild(at, b, 500.0))
-    open_ = simulate(s, design=d, steps=steps, gate=False, tamper=_wild(at, b, 500.0))
+    nominal = simulate(s, design=d, steps=steps, isolate=False)
+    gated = simulate(s, design=d, steps=steps, tamper=_wild(at, b, 500.0), isolate=False)
+    open_ = simulate(s, design=d, steps=steps, gate=False, tamper=_wild(at, b, 500.0), isolate=False)
     late = slice(at + 100, steps + 1)
     m_nom = np.nanmean(nominal.mse[late], axis=0)
     m_gate = np.nanmean(gated.mse[late], axis=0)
