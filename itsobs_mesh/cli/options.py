@@ -26,6 +26,22 @@ def add_json(p: argparse.ArgumentParser, what: str = "print one JSON object inst
     p.add_argument("--json", action="store_true", help=what)
 
 
+def add_isolate(p: argparse.ArgumentParser) -> None:
+    """``--isolate``: every AV runs its liar detector (estimation/liars.py); off by default
+    (``--no-isolate``, the default, is accepted)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--isolate",
+        dest="isolate",
+        action="store_true",
+        help="every AV runs its liar detector (estimation/liars.py): a neighbour whose estimate contradicts "
+        "the AV's forecast is isolated and named (exit 5/6); costs about 2x the CPU, and on highway-32 a "
+        "threshold of minutes the first time (then cached)",
+    )
+    g.add_argument("--no-isolate", dest="isolate", action="store_false", help="the default: no liar detector")
+    p.set_defaults(isolate=False)
+
+
 def add_steps_seed(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, metavar="N", help="number of steps (default: the scenario's)")
     p.add_argument("--seed", type=int, metavar="S", help="seed of the world's randomness (default: the scenario's)")

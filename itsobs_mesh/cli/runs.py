@@ -11,6 +11,7 @@ import argparse
 import sys
 
 from itsobs_mesh.cli.options import (
+    add_isolate,
     add_json,
     add_scenario,
     add_steps_seed,
@@ -73,7 +74,7 @@ def add_run(sub) -> None:
         "--join-timeout", type=float, default=60.0, metavar="S", help="seconds for every process to join (default 60)"
     )
     add_json(p)
-    p.add_argument("--isolate", action="store_true", help="every AV runs its liar detector (estimation/liars.py)")
+    add_isolate(p)
     p.set_defaults(func=run_run)
 
 
@@ -270,6 +271,7 @@ def add_agent(sub) -> None:
         help="experiments: play a compromised vehicle, publishing estimate + OFFSET from FROM_STEP on "
         "(as simulate's tamper; its neighbours' gates should contain it)",
     )
+    add_isolate(p)
     p.set_defaults(func=run_agent_command)
 
 
@@ -294,6 +296,7 @@ def run_agent_command(args) -> int:
             join_timeout=args.join_timeout,
             world_timeout=WORLD_TIMEOUT_S if args.world_timeout is None else args.world_timeout,
             tamper=tamper,
+            isolate=args.isolate,
         )
     except ValueError as exc:
         print(f"itsobs-mesh agent {args.av_id}: error: {exc}", file=sys.stderr)

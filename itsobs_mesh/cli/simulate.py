@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from typing import TYPE_CHECKING
 
-from itsobs_mesh.cli.options import add_json, add_scenario, add_steps_seed, scenario_of
+from itsobs_mesh.cli.options import add_isolate, add_json, add_scenario, add_steps_seed, scenario_of
 from itsobs_mesh.cli.output import CliError, fmt, print_json, print_story
 from itsobs_mesh.cli.progress import progress_for
 
@@ -45,12 +45,13 @@ def add_simulate(sub) -> None:
     p.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording of the run")
     p.add_argument("--baselines", action="store_true", help="traffic scenarios: also central, local and paper")
     p.add_argument("--no-gate", action="store_true", help="run without the neighbour gate (estimation/gate.py)")
-    p.add_argument("--isolate", action="store_true", help="run each AV's liar detector (estimation/liars.py)")
+    add_isolate(p)
     add_json(p)
     p.set_defaults(func=run_simulate)
 
 
 def run_simulate(args) -> int:
+    from itsobs_mesh.sim.liar_report import liar_verdict
     from itsobs_mesh.sim.simulate import simulate
 
     scenario = scenario_of(args.scenario, args.steps, args.seed)
@@ -64,11 +65,13 @@ def run_simulate(args) -> int:
 
         record_simulation(result, args.record)
     summary = result.summary()
-    code = EXIT_DIVERGED if summary["diverged"] else 0
+    code, verdict = liar_verdict(summary["liar_records"])  # 5: a liar isolated, 6: one still used
+    if summary["diverged"]:
+        code, verdict = EXIT_DIVERGED, verdict + [diverged_line(summary)]
     if args.json:
         print_json(summary)
-        if code:
-            print(diverged_line(summary), file=sys.stderr)
+        for line in verdict:
+            print(line, file=sys.stderr)
         return code
     print(
         f"Simulated {scenario.name}: {summary['steps']} steps, seed {summary['seed']}, "
@@ -84,12 +87,12 @@ def run_simulate(args) -> int:
         print(f"  isolated: {rec['isolated']} by {rec['av']} from step {rec['step']}")
     for rec in summary["suspected"]:
         print(f"  suspected (still used): {rec['suspected']} by {rec['av']} from step {rec['step']}")
-    if code:
-        print(diverged_line(summary))
+    for line in verdict:
+        print(line)
     return code
 
 
-EXIT_DIVERGED = 3  # simulate: some AV's error diverged (README "Exit codes")
+EXIT_DIVERGED = 3  # simulate: some AV's error diverged (README "Exit codes"; before a liar's 5 and 6)
 
 
 def diverged_line(summary: dict) -> str:

@@ -14,11 +14,13 @@ import numpy as np
 
 from itsobs_mesh.analysis.alarms import Alarm, AlarmTracker
 from itsobs_mesh.design import Design, default_design
+from itsobs_mesh.estimation.liars import NOMINAL, forecast_of, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
 from itsobs_mesh.faults import FaultState, topology_changes
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario
+from itsobs_mesh.sim.liar_report import liar_records, liars_named
 from itsobs_mesh.sim.metrics import hdv_errors, last_phase_unbounded, mse, phases
 from itsobs_mesh.sim.prediction import phase_predictions
 from itsobs_mesh.sim.world import World, initial_estimate
@@ -48,7 +50,7 @@ class SimulationResult:
     def liars(self) -> list[str]:
         """The AVs isolated or suspected, in step order, by an AV not named so far (a liar's own later
         verdicts do not count: the honest AVs it judges run a network the yardstick does not describe)."""
-        return liars_named(self.isolations + self.suspicions)
+        return liars_named(self.isolations + self.suspicions, self.suspicions)
 
     def diverged(self) -> list[str]:
         """AVs whose error is growing at the end of the run: their last phase is judged unbounded on its own
@@ -75,6 +77,8 @@ class SimulationResult:
                 "mse_final": float(finite[-1]) if finite.size else None,
                 "alive_at_end": bool(np.isfinite(col[-1])),
             }
+        isolated = [{"step": k, "av": av, "isolated": j} for k, av, j in self.isolations]
+        suspected = [{"step": k, "av": av, "suspected": j} for k, av, j in self.suspicions]
         return {
             "scenario": self.scenario.name,
             "steps": self.steps,
@@ -89,23 +93,12 @@ class SimulationResult:
             "alarms": [a.to_json() for a in self.alarms],
             "gate_flags": self.gate_flags,
             "gate_peak": self.gate_peak,
-            "isolated": [{"step": k, "av": av, "isolated": j} for k, av, j in self.isolations],
-            "suspected": [{"step": k, "av": av, "suspected": j} for k, av, j in self.suspicions],
+            "isolated": isolated,
+            "suspected": suspected,
             "liars": self.liars(),
+            "liar_records": liar_records(self.scenario, isolated, suspected),
             "liar_peak": self.liar_peak,
         }
-
-
-def liars_named(verdicts) -> list[str]:
-    """From (step, av, neighbour) verdicts: the neighbours named, in step order, by an AV that no
-    verdict of an earlier step named (the one rule of simulate's and run's ``liars``)."""
-    named: set[str] = set()
-    by_step: dict[int, list[tuple[str, str]]] = {}
-    for k, av, j in verdicts:
-        by_step.setdefault(k, []).append((av, j))
-    for k in sorted(by_step):
-        named |= {j for av, j in by_step[k] if av not in named}
-    return sorted(named)
 
 
 def simulate(
@@ -122,7 +115,7 @@ def simulate(
     """Run the scenario in-process: the world, every AV's observer step, the scheduled faults.
 
     ``gate``: each AV's neighbour gate (gate.py; on, as in the runtime).  ``isolate``: each AV's liar
-    detector (liars.py; off by default, docs/decisions/liars.md).  ``tamper(k, j, x̂)``: for
+    detector (liars.py; opt-in, as in the runtime; docs/decisions/liars.md).  ``tamper(k, j, x̂)``: for
     experiments with a compromised vehicle, what AV j's neighbours receive at step k instead of its
     estimate x̂ of step k−1 (its own estimate is not changed).
     """
@@ -143,7 +136,10 @@ def simulate(
     deadline_ms = scenario.dt * 1000.0
 
     est: dict[int, np.ndarray] = {i: initial_estimate(scenario) for i in range(n)}
-    avs = [AvStep(params, i, gate, isolate) for i in range(n)]
+    # the liar detectors' error covariance forecast: one for the run, it depends on the faults only
+    forecast = forecast_of(params) if isolate else None
+    avs = [AvStep(params, i, gate, isolate, forecast) for i in range(n)]
+    topologies: dict[int, tuple] = {}  # the network of each step, as the forecast reads it (liars.step_topology)
     isolations: list[tuple[int, str, str]] = []
     suspicions: list[tuple[int, str, str]] = []  # crossed the threshold, not isolable (liars.py)
     state = FaultState()
@@ -172,14 +168,22 @@ def simulate(
             elif f.kind == "restart":
                 est.pop(idx[f.av], None)  # a restarted AV starts from its neighbours' estimates
                 avs[idx[f.av]].restart()  # (a new process: it learns its gate again)
-        if k in schedule:  # the liar detector's yardstick is the nominal network's (liars.py)
-            for av in avs:
-                av.fault_applied()
         if any(topology_changes(f) for f in schedule.get(k, [])):
             raised, cleared = tracker.update(k, state.network(base))
             events.extend((k, f"alarm: {a.describe()}") for a in raised)
             events.extend((k, f"alarm cleared: {a.describe()}") for a in cleared)
         _, truth, readings = world.step()
+        if forecast is not None:
+            silent = state.dead | state.paused
+            if state == FaultState() and len(est) == n and k not in schedule:
+                topologies[k] = NOMINAL
+            else:  # an AV without an estimate (restarted, nobody heard yet) sends none either
+                waiting = frozenset(av_ids[i] for i in range(n) if i not in est) - silent
+                back = frozenset(f.av for f in schedule.get(k, []) if f.kind == "restart")
+                quiet, blocked, back = step_topology(state, silent, base.arcs, k, seed, deadline_ms, back)
+                blocked |= {a for a in base.arcs if a[0] in waiting and a[1] not in silent}
+                topologies[k] = (quiet, blocked, back)
+            topologies.pop(k - 2, None)
         new: dict[int, np.ndarray] = {}
         for i in range(n):
             me = av_ids[i]
@@ -195,6 +199,7 @@ def simulate(
                 heard[j] = est[j] if tamper is None else tamper(k, j, est[j])
                 if av_ids[j] in readings:
                     meas[j] = readings[av_ids[j]]
+            avs[i].at_step(k, topologies.__getitem__)
             post = avs[i].step(est.get(i), heard, meas)
             isolations.extend((k, me, av_ids[j]) for j in avs[i].last_isolated)
             suspicions.extend((k, me, av_ids[j]) for j in avs[i].last_suspected)

@@ -40,6 +40,7 @@ from typing import Protocol
 
 import numpy as np
 
+from itsobs_mesh.estimation.liars import NOMINAL, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
 from itsobs_mesh.runtime import codec
@@ -277,6 +278,12 @@ class AgentCore:
         self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
         self.dim = params.dim
         self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", False))
+        self._arcs = tuple(  # every arc of the scenario's network (sender, receiver), for _topology
+            (self.ids[j], self.ids[i])
+            for i in range(params.n)
+            for j in range(params.n)
+            if i != j and params.hears[i, j]
+        )
         self.inbox = Inbox(me, self.dim)
         self.est = np.zeros(self.dim) if setup.initial is None else setup.initial.copy()  # x̂_{me,k|k}
 
@@ -531,8 +538,7 @@ class AgentCore:
         r, step = st.reading, st.reading.step
         self.counters.wait_nbrs_s += max(0.0, now - st.t_wait)
         used = self._sort_heard(st)
-        if self.timeline.state_at(step) != NOMINAL_FAULTS:  # as simulate: from the first fault on, the
-            self.avstep.fault_applied()  # liar detector stops judging (estimation/liars.py)
+        self.avstep.at_step(step, self._topology)  # the liar detector's threshold of this step (liars.py)
         post = self.avstep.step(None if st.fresh else self.est, used.estimates, used.readings)
         for jj in self.avstep.last_suspected:
             self.suspicions.append((step, self.ids[jj]))
@@ -564,6 +570,14 @@ class AgentCore:
         self._step = None
         self.phase = Phase.TICK
         self._idle_since = now
+
+    def _topology(self, step: int):
+        """The network of ``step`` as simulate gives it to the liar detector's forecast (liars.step_topology)."""
+        arcs = self.timeline.state_at(step) if self.timeline.seq >= 0 else NOMINAL_FAULTS
+        if arcs == NOMINAL_FAULTS:
+            return NOMINAL
+        back = frozenset(a for a, k in arcs.fresh if k == step)
+        return step_topology(arcs, arcs.silent, self._arcs, step, self.setup.seed, self.deadline_ms_nominal, back)
 
     def _sort_heard(self, st: _Step) -> _Heard:
         """What of the step's messages enters the step (delivered by the fault state, not fresh), and why the

@@ -23,6 +23,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent.core import AgentCore, CoreConfig, Log, Publish, PublishFinal
@@ -228,7 +229,8 @@ def run_agent(
             if scenario.traffic.kind == "sumo":
                 setup = TrafficSetup.from_scenario(scenario)
             else:
-                setup = AgentSetup.from_scenario(scenario, load_params(scenario, options.design))
+                params = load_params(scenario, options.design, liars=options.isolate)
+                setup = replace(AgentSetup.from_scenario(scenario, params), isolate=options.isolate)
         keys = Keys(options.run or setup.name)
         config = CoreConfig(
             stall_timeout=options.stall_timeout,

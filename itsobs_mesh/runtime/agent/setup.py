@@ -51,7 +51,7 @@ class AgentSetup:
     params: ObserverParams = field(repr=False)
     sensors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
     initial: np.ndarray | None = field(default=None, repr=False)  # x̂_{0|0}: sim/world.py initial_estimate
-    isolate: bool = False  # run the liar detector (estimation/liars.py), as simulate(isolate=True)
+    isolate: bool = False  # run the liar detector (estimation/liars.py; opt-in, as in simulate)
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario", params: ObserverParams) -> "AgentSetup":
@@ -80,7 +80,7 @@ def load_setup(path: str | Path):
     return setup
 
 
-def load_params(scenario: "Scenario", design_file: str | Path | None = None, liars: bool = False) -> ObserverParams:
+def load_params(scenario: "Scenario", design_file: str | Path | None = None, liars: bool = True) -> ObserverParams:
     """Observer parameters from a ``--design`` file, or of the default design (as ``simulate``); design/ is
     imported here only: an agent started by the launcher gets its parameters and never loads scipy."""
     from itsobs_mesh.design import default_design, load_design
@@ -112,6 +112,8 @@ class AgentOptions:
         how long the world may stay unreachable mid-run.
     tamper : tuple[int, float] | None
         Experiments: (from step, offset) — publish estimate + offset, a compromised vehicle.
+    isolate : bool
+        Run the liar detector (``--isolate``; off by default; a launcher-started agent takes its setup's).
     """
 
     av_id: str
@@ -128,6 +130,7 @@ class AgentOptions:
     join_timeout: float = 120.0
     world_timeout: float = WORLD_TIMEOUT_S
     tamper: tuple[int, float] | None = None
+    isolate: bool = False
 
     def __post_init__(self) -> None:
         for name in ("stall_timeout", "join_timeout", "world_timeout"):
