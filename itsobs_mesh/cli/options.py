@@ -35,8 +35,7 @@ def add_isolate(p: argparse.ArgumentParser) -> None:
         dest="isolate",
         action="store_true",
         help="every AV runs its liar detector (estimation/liars.py): a neighbour whose estimate contradicts "
-        "the AV's forecast is isolated and named (exit 5/6); costs about 2x the CPU, and on highway-32 a "
-        "threshold of minutes the first time (then cached)",
+        "the AV's forecast is isolated and named (exit 5/6); costs about 2x the CPU of a run",
     )
     g.add_argument("--no-isolate", dest="isolate", action="store_false", help="the default: no liar detector")
     p.set_defaults(isolate=False)

@@ -1,6 +1,5 @@
 """The evidence the liar detector (``--isolate``) never names an honest AV — on the paper scenarios and
-platoon-16 (the moving-traffic ones run the CI filter, which has no detector; highway-32's threshold
-takes tens of minutes to compute uncached, so its honest run is in benchmarks/bench_attacks.py), several seeds,
+platoon-16 and highway-32 (the moving-traffic ones run the CI filter, which has no detector), several seeds,
 their scheduled faults (moved into the initial transient, which is judged too), and the fault schedules
 a campaign generates (kill, pause/resume, restart, link-down/up, loss bursts, delay, partitions)."""
 
@@ -66,3 +65,13 @@ def test_no_honest_av_is_named_on_platoon_16_under_generated_chaos(load):
         r = simulate(faulted, design=d, steps=800, seed=seed, isolate=True)
         assert _verdicts(r) == (), (seed, _verdicts(r)[:4])
     assert {"kill", "pause", "resume", "restart", "link-down", "loss", "delay"} <= kinds
+
+
+@pytest.mark.slow
+def test_no_honest_av_is_named_on_highway_32_under_generated_chaos(load):
+    s = load("highway-32")
+    d = default_design(s)
+    faulted = _chaos(s, 1, start=10, rate=0.003, duration=60)
+    assert len([f for f in faulted.faults if f.at <= 250]) >= 3
+    r = simulate(faulted, design=d, steps=250, seed=1, isolate=True)
+    assert _verdicts(r) == (), _verdicts(r)[:4]
