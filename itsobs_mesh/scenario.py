@@ -290,6 +290,12 @@ class Scenario:
     def motion_model(self) -> MotionModel:
         return self.model.build(self.dt)
 
+    def fault_arcs(self) -> frozenset[tuple[str, str]]:
+        """The arcs a link fault may name: the network's, or on moving traffic whose radio is not restricted to
+        ``[network] links``, every ordered pair of AVs (the radio may link any two)."""
+        ids = self.av_ids
+        return _fault_arcs(self.network, ids, self.traffic.kind == "sumo" and not self.radio.restrict_to_links)
+
     def av(self, av_id: str) -> AvSpec:
         for a in self.avs:
             if a.id == av_id:
@@ -439,7 +445,8 @@ def scenario_from_dict(doc: dict, source: str = "<dict>") -> Scenario:
         raise r.fail("network", "missing table")
     network = _read_network(r, doc, av_ids)
     radio = _read_radio(r, doc, sumo, bool(network.links))
-    faults = _read_faults(r, doc, set(av_ids), network, steps)
+    any_pair = sumo and not radio.restrict_to_links
+    faults = _read_faults(r, doc, set(av_ids), network, steps, _fault_arcs(network, av_ids, any_pair))
     prior = _read_prior(r, head.get("prior", "zero"), m)
     return Scenario(name, steps, seed, dt, model, hdvs, avs, network, faults, source, traffic, radio, prior)
 
@@ -778,12 +785,20 @@ def _read_network(r: _Reader, doc: dict, av_ids: list[str]) -> NetworkSpec:
     return NetworkSpec(directed, tuple(links), wspec, weight_seed)
 
 
-def _read_faults(r: _Reader, doc: dict, av_ids: set[str], net: NetworkSpec, steps: int) -> tuple[FaultSpec, ...]:
+def _fault_arcs(net: NetworkSpec, av_ids, any_pair: bool) -> frozenset[tuple[str, str]]:
+    if any_pair:
+        return frozenset((u, v) for u in av_ids for v in av_ids if u != v)
     arcs = set()
     for u, v in net.links:
         arcs.add((u, v))
         if not net.directed:
             arcs.add((v, u))
+    return frozenset(arcs)
+
+
+def _read_faults(
+    r: _Reader, doc: dict, av_ids: set[str], net: NetworkSpec, steps: int, arcs: frozenset[tuple[str, str]]
+) -> tuple[FaultSpec, ...]:
     out = []
     for k, f in enumerate(r.array(doc.get("fault", []), "fault")):
         where = f"fault[{k}]"

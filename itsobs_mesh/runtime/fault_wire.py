@@ -81,11 +81,7 @@ def fault_from_control(c: codec.Control, scenario: "Scenario", at: int | None = 
         direction = a.get("direction", "forward" if directed else "both")
         if direction not in ("both", "forward"):
             raise FaultRequestError(f"{kind.value}: direction {direction!r}, expected 'both' or 'forward'")
-        arcs = set()
-        for x, y in scenario.network.links:
-            arcs.add((x, y))
-            if not directed:
-                arcs.add((y, x))
+        arcs = scenario.fault_arcs()
         if (direction == "forward" and (u, v) not in arcs) or not ({(u, v), (v, u)} & arcs):
             raise FaultRequestError(f"{kind.value}: no link {u} -> {v} in the network of {scenario.name}")
         value = _number(kind, a.get(kind.parameter)) if kind.parameter else 0.0

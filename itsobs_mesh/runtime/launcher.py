@@ -694,6 +694,7 @@ class _Run:
         if self.traffic:  # as simulate's: the world's alarms (blind AVs), its events and the faults, no phases
             s = result.summary
             faults["phases"], faults["alarms"] = [], s.pop("traffic_alarms")
+            _at_world_steps(faults["events"], s.pop("fault_steps"))
             faults["events"] = sorted(s.pop("traffic_events") + faults["events"], key=lambda e: e["step"])
         result.summary.update(faults)
         for c, e in self.extra_child:
@@ -765,6 +766,19 @@ class _Run:
                 self.setup_file.unlink(missing_ok=True)  # the logs stay, the hand-over (the whole design) does not
                 if failed:
                     print(f"itsobs-mesh run: logs of run {self.run_id} kept in {self.workdir}", file=sys.stderr)
+
+
+def _at_world_steps(events: list[dict], in_force: list[dict]) -> None:
+    """A moving-traffic run's fault events at the step the world's ticks first applied each fault
+    (``traffic_world_node.py``: a live fault can take effect after the step the coordinator announced);
+    matched in order by their text."""
+    for f in in_force:
+        for e in events:
+            if e["event"] == f["event"] and not e.get("_matched"):
+                e["step"], e["_matched"] = f["step"], True
+                break
+    for e in events:
+        e.pop("_matched", None)
 
 
 class _NoAlarms:

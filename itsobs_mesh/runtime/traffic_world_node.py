@@ -11,8 +11,15 @@ the road is never active again (a kill); an HDV that left is no longer scored.
 Score: every AV's :class:`codec.BeliefMessage` of step k carries its posterior of k−1; the world scores
 it against the truth of k−1 when the AV took step k−1 (and the finals, the last step), into the
 arrays ``traffic/simulate.Score`` summarises for ``simulate`` — one implementation of the score.  The
-posterior of an AV's last step before a pause or kill never reaches the world (its next message is
-the one that would carry it): that (AV, step) is left unscored.
+posterior of an AV's last step before a kill, pause or restart is left unscored, by simulate's rule
+(``traffic/simulate.py``): its next message is the one that would carry it, and a killed or replaced
+process never sends it (a resumed one does, late).  A restarted AV's first message carries its initial
+belief, not a posterior.
+
+Faults: a live fault (``inject``) reaches the world on ``ctl/fault`` while it runs, so the step it takes
+effect from is the first tick the world resolves under it, which can be later than the ``at`` the
+coordinator announced; the world reports that step (``fault_steps``) and the launcher gives it to the
+fault's event, so the run's events say where each fault took effect (docs/design.md §9).
 """
 
 from __future__ import annotations
@@ -25,7 +32,9 @@ import numpy as np
 from itsobs_mesh.estimation.ci_diffusion import Belief
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent.traffic import TrafficSetup
-from itsobs_mesh.runtime.fault_view import ArcFaults
+from itsobs_mesh.runtime.fault_view import ArcFaults, is_fault_control
+from itsobs_mesh.runtime.fault_wire import FaultRequestError, fault_from_control
+from itsobs_mesh.runtime.keys import CTL_FAULT_STATE
 from itsobs_mesh.runtime.world_node import WorldProcess
 from itsobs_mesh.traffic.simulate import Score
 from itsobs_mesh.traffic.world import TrafficWorld, WorldStep
@@ -50,6 +59,11 @@ class TrafficWorldProcess(WorldProcess):
         self.active = np.zeros((steps + 2, n), dtype=bool)
         self.present = np.zeros((steps + 1, N), dtype=bool)
         self.trackable = np.zeros((steps + 1, n, N), dtype=bool)
+        # the AVs a tick's fault state kills, stops or restarts: their posterior of the step before is not scored
+        self.silenced = np.zeros((steps + 2, n), dtype=bool)
+        self._fault_text: dict[int, str] = {}  # seq of a fault control seen -> its fault's text
+        self._seq_in_force = -1
+        self.fault_steps: list[dict] = []  # {step, seq, event}: the tick each fault first took effect at
         self.nees_sum, self.nees_count = 0.0, 0
         self.last_step: WorldStep | None = None
         # with a recorder in the run: each step's world and vehicles, until its snapshot is sent
@@ -102,7 +116,9 @@ class TrafficWorldProcess(WorldProcess):
     def _score(self, i: int, k: int, b: codec.BeliefMessage) -> None:
         """AV i's posterior of step k, if it took step k: position errors, estimates and NEES (simulate's
         ``traffic/simulate._score``)."""
-        if k < 1 or not self.active[k, i] or np.isfinite(self.err[k, i]).any() or np.isinf(self.err[k, i]).any():
+        if k < 1 or not self.active[k, i] or self.silenced[k + 1, i]:
+            return
+        if np.isfinite(self.err[k, i]).any() or np.isinf(self.err[k, i]).any():
             return
         belief = Belief(b.info, b.vec, b.known)
         truth, row = self.truth[k], self.present[k]
@@ -130,6 +146,9 @@ class TrafficWorldProcess(WorldProcess):
         k, _snap = prepared
         timeline = self.faults.timeline
         faults = timeline.state_at(k) if timeline.seq >= 0 else ArcFaults()
+        self._note_faults_in_force(k, timeline.seq)
+        # before the tick goes out: its AV's message of k (the posterior of k−1) may follow at once
+        self.silenced[k] = [a in faults.silent or (a, k) in faults.fresh for a in self.ids]
         w = self.tw.resolve(faults)
         self.last_step = w
         self._truth_pub = truth_pub
@@ -173,6 +192,32 @@ class TrafficWorldProcess(WorldProcess):
             self.k = k
         # the lockstep barrier of step k−1 is behind us: every posterior of k−2 has arrived
         self._send_snapshot(k - 2)
+
+    def _on_ctl(self, sample) -> None:
+        """As the world's, and the text of every fault control, for the step it takes effect at."""
+        super()._on_ctl(sample)
+        try:
+            c = codec.decode_control(sample.payload.to_bytes())
+        except codec.CodecError:
+            return  # counted by the world's own handler
+        seq = c.args.get("seq")
+        if not is_fault_control(c) or c.command == CTL_FAULT_STATE or not isinstance(seq, int):
+            return
+        try:
+            text = fault_from_control(codec.Control(c.command, _fault_args(c.args)), self.scenario, 0).describe()
+        except (FaultRequestError, ValueError, TypeError):
+            text = c.command
+        with self.cond:
+            self._fault_text.setdefault(seq, text)
+
+    def _note_faults_in_force(self, k: int, seq: int) -> None:
+        """Every fault whose state a tick of step k first resolves under: ``fault_steps``."""
+        if seq <= self._seq_in_force:
+            return
+        with self.cond:
+            for s in sorted(x for x in self._fault_text if self._seq_in_force < x <= seq):
+                self.fault_steps.append({"step": k, "seq": s, "event": self._fault_text[s]})
+        self._seq_in_force = seq
 
     def _send_snapshot(self, k: int) -> None:
         """Step k for the recorder (``codec.TrafficSnapshot`` on ``world/truth``), if one records the run."""
@@ -248,7 +293,15 @@ class TrafficWorldProcess(WorldProcess):
                 "trackability": tw.track.summary(sc.dt),
                 "redundancy": tw.redundancy().summary(),
                 "traffic_events": [{"step": k, "event": e} for k, e in tw.events],
+                "fault_steps": list(self.fault_steps),
                 "traffic_alarms": [a.to_json() for a in tw.track.alarms],
             }
         )
         return out
+
+
+def _fault_args(args: dict) -> dict:
+    """A published fault control's arguments without what the coordinator added to it."""
+    from itsobs_mesh.runtime.fault_wire import PUBLISHED_FIELDS
+
+    return {k: v for k, v in args.items() if k not in PUBLISHED_FIELDS and k != "source"}

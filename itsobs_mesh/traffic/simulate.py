@@ -2,7 +2,11 @@
 step, the over-time analysis, and the score (coverage, RMSE) — optionally with the baselines.
 
 ``simulate_traffic(scenario)`` is what ``simulate`` dispatches to for ``[traffic] kind = "sumo"``.
-Scored: every (AV, HDV, step) with the AV alive on the road and the HDV on the road.  An AV that holds
+Scored: every (AV, HDV, step) with the AV alive on the road and the HDV on the road, except an AV's last
+step before a kill, pause or restart (docs/design.md §9: that posterior would travel with the AV's next
+message, which a distributed run's killed, paused or restarted process never sends).  A restarted AV
+starts again from the initial belief (a new process has lost its memory), as a distributed run's does;
+its message of the restart step carries that belief.  An AV that holds
 no estimate of a scored HDV counts as a miss in coverage and is left out of the RMSE
 (``estimated_fraction`` says how often that happened).  Baselines, each scored on the same
 (AV, HDV, step) set: ``central`` (one Kalman filter with every reading of the step), ``local``
@@ -171,6 +175,11 @@ def simulate_traffic(
         paper = {i: (np.full((N, model.m), np.nan), np.zeros(N, dtype=bool)) for i in range(n)} if baselines else {}
         for k in range(1, steps + 1):
             w = world.step()
+            for i in _restarted(world.schedule.get(k, ()), av_ids):
+                ci[i] = Belief.initial(fm, N)  # a new process: it has lost its memory
+                if baselines:
+                    local[i] = Belief.initial(fm, N)
+                    paper[i] = (np.full((N, model.m), np.nan), np.zeros(N, dtype=bool))
             snap, active, active_mask, reads, Y, senders = (
                 w.snap,
                 w.active,
@@ -209,6 +218,7 @@ def simulate_traffic(
                     rho_met += key in rho_cache
             # score
             scored = active_mask[:, None] & snap.hdv_present[None, :]
+            scored[_silenced(world.schedule.get(k + 1, ()), av_ids)] = False  # its posterior never leaves it
             truth = snap.hdv_truth
             _score(scores["ci"], k, scored, {i: ci[i] for i in range(n)}, truth, pos_idx)
             if baselines:
@@ -258,6 +268,17 @@ def simulate_traffic(
         red.summary(),
         frozen,
     )
+
+
+def _restarted(faults, av_ids) -> list[int]:
+    """The AVs a fault of this step restarts."""
+    return [av_ids.index(f.av) for f in faults if f.kind == "restart" and f.av in av_ids]
+
+
+def _silenced(faults, av_ids) -> list[int]:
+    """The AVs whose process a fault of the next step kills, stops or replaces: their posterior of this step
+    is not scored (see the module docstring)."""
+    return [av_ids.index(f.av) for f in faults if f.kind in ("kill", "pause", "restart") and f.av in av_ids]
 
 
 def _score(score: Score, k: int, scored: np.ndarray, beliefs: dict, truth: np.ndarray, pos_idx: list) -> None:

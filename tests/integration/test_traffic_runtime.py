@@ -1,23 +1,27 @@
 """`run` on moving traffic: a world process running SUMO and one Zenoh process per AV (loopback, scouting
 off, unique ports and run ids, bounded timeouts, every process cleaned up by the launcher) equals
-`simulate` of the same scenario and seed to 1e-9, with and without scheduled faults."""
+`simulate` of the same scenario and seed to 1e-9, with and without scheduled faults, with AVs leaving the
+road and entering it late, restarted, and with faults injected live (``itsobs-mesh inject``)."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from itsobs_mesh.runtime.launcher import run_scenario
-from itsobs_mesh.scenario import load_scenario, scenario_from_dict, scenario_to_toml
+from itsobs_mesh.scenario import load_scenario, scenario_from_dict, scenario_to_dict, scenario_to_toml
 from itsobs_mesh.traffic.simulate import simulate_traffic
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from builders import SCENARIOS, scenario_dict  # noqa: E402
+from builders import SCENARIOS, scenario_dict, traffic_variant  # noqa: E402
 
 pytestmark = pytest.mark.integration
 
@@ -36,9 +40,12 @@ def _merge(tmp_path: Path, steps: int, faults: list[dict] | None = None) -> Path
     return out
 
 
-def _simulated(path: Path):
-    """simulate_traffic of ``path``: its summary and every scored position estimate, as the world stores them."""
+def _simulated(path: Path, faults: list[dict] | None = None):
+    """simulate_traffic of ``path`` (with ``faults`` as its schedule, if given): its summary and every scored
+    position estimate, as the world stores them."""
     sc = load_scenario(path)
+    if faults is not None:
+        sc = scenario_from_dict({**scenario_to_dict(sc), "fault": faults}, str(path))
     pos = list(sc.motion_model().position_indices)
     ref = np.full((sc.steps + 1, len(sc.av_ids), len(sc.hdv_ids), len(pos)), np.nan)
 
@@ -93,14 +100,145 @@ def test_lockstep_traffic_run_with_scheduled_faults_equals_simulate(tmp_path):
     s = res.summary
     assert s["completed"], s["exit_reason"]
     killed = load_scenario(path).av_ids.index("a5")
-    # a5's posterior of step 29 would have travelled with its message of step 30: it never reached the world
-    assert np.isfinite(ref[29, killed]).any() and not np.isfinite(res.estimates[29, killed]).any()
-    ref[29, killed] = np.nan
+    # a5's posterior of step 29 would travel with its message of step 30, which a killed process never sends:
+    # simulate leaves it unscored by the same rule (traffic/simulate.py)
+    assert np.isfinite(ref[28, killed]).any() and not np.isfinite(ref[29, killed]).any()
     _assert_same(res.estimates, ref)
     assert not np.isfinite(res.estimates[30:, killed]).any()
     texts = [e["event"] for e in s["events"]]
     assert "kill a5" in texts and any(t.startswith("partition") for t in texts) and any("heal" in t for t in texts)
     assert "a5" not in s["agents_reporting"]
+
+
+def test_lockstep_traffic_run_with_an_av_leaving_and_one_entering_late_equals_simulate(tmp_path):
+    """The merge with a0 routed off the road before the end (its route stops on the acceleration lane) and a6
+    departing a second after the warm-up: the run reports both events at simulate's steps and equals it to
+    1e-9.  A0 is no longer scored once it left (its last posterior, sent with its first tick off the road, is);
+    a6 is scored from the step it entered."""
+    path = traffic_variant(
+        tmp_path,
+        "highway-merge",
+        steps=60,
+        routes={"r_short": "main_in accel"},
+        vehicles={"av0": {"route": "r_short", "arrivalPos": "150"}, "av6": {"depart": "11.0"}},
+    )
+    sim, ref = _simulated(path)
+    road = [(e["step"], e["event"]) for e in sim["events"] if "road" in e["event"]]
+    assert [t for _, t in road] == ["a6 entered the road", "a0 left the road"], road
+    (entered, _), (left, _) = road
+    assert 1 < entered < left < 60
+    res = _run(path)
+    s = res.summary
+    assert s["completed"], s["exit_reason"]
+    assert [(e["step"], e["event"]) for e in s["events"] if "road" in e["event"]] == road
+    _assert_same(res.estimates, ref)
+    a0, a6 = (load_scenario(path).av_ids.index(a) for a in ("a0", "a6"))
+    assert np.isfinite(res.estimates[left - 1, a0]).any() and not np.isfinite(res.estimates[left:, a0]).any()
+    assert not np.isfinite(res.estimates[:entered, a6]).any() and np.isfinite(res.estimates[entered:, a6]).any()
+    for key in FIELDS:
+        assert s[key] == pytest.approx(sim[key], rel=1e-12), key
+    assert s["per_av"]["a6"]["rmse_position"] == pytest.approx(sim["per_av"]["a6"]["rmse_position"], rel=1e-9)
+
+
+def test_lockstep_traffic_restarts_equal_simulate(tmp_path):
+    """A restarted AV is a new process that has lost its memory: it starts again from the initial belief,
+    in the run as in simulate (a5 killed then restarted, a3 restarted while alive).  Every (AV, step) equals
+    simulate to 1e-9; the last step before each kill or restart is unscored in both."""
+    faults = [
+        {"at": 20, "kind": "kill", "av": "a5"},
+        {"at": 25, "kind": "restart", "av": "a3"},
+        {"at": 35, "kind": "restart", "av": "a5"},
+    ]
+    path = _merge(tmp_path, 60, faults)
+    sim, ref = _simulated(path)
+    kept, _ = _simulated(path, faults=faults[:1])  # a3 keeping its memory would be another run
+    res = _run(path)
+    s = res.summary
+    assert s["completed"], s["exit_reason"]
+    assert [e["event"] for e in s["events"] if e["event"].split()[0] in ("kill", "restart")] == [
+        "kill a5",
+        "restart a3",
+        "restart a5",
+    ]
+    _assert_same(res.estimates, ref)
+    a3, a5 = (load_scenario(path).av_ids.index(a) for a in ("a3", "a5"))
+    assert not np.isfinite(ref[24, a3]).any() and not np.isfinite(ref[19:35, a5]).any()
+    assert np.isfinite(ref[25:, a3]).any() and np.isfinite(ref[35:, a5]).any()
+    assert sim["rmse_position"] != kept["rmse_position"]
+    assert sorted(s["agents_reporting"]) == sorted(load_scenario(path).av_ids)
+
+
+def _inject(run_id: str, endpoint: str, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run(
+        [sys.executable, "-m", "itsobs_mesh", "inject", "--run", run_id, "--connect", endpoint, *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def test_lockstep_traffic_run_with_live_link_down_and_kill(tmp_path):
+    """``itsobs-mesh inject`` on a lockstep traffic run: a link-down, then a kill.  Each event reports the step
+    the world's ticks first applied it (a live fault can land after the step announced); with the link-down
+    scheduled at its step, simulate equals the run to 1e-9 until the kill.  The killed AV is gone from its
+    event's step on: not scored, never named as a sender (nobody heard it at the last step), not reporting."""
+    steps = 500
+    path = _merge(tmp_path, steps)
+    info: dict = {}
+    step = {"k": 0}
+    results: dict = {}
+
+    def wait_for(k: int) -> None:
+        deadline = time.monotonic() + 120
+        while ("ep" not in info or step["k"] < k) and time.monotonic() < deadline:
+            time.sleep(0.02)
+
+    def driver():
+        try:
+            wait_for(40)
+            results["down"] = _inject(info["run"], info["ep"], "--json", "link-down", "a2", "a7")
+            wait_for(step["k"] + 30)
+            results["kill"] = _inject(info["run"], info["ep"], "--json", "kill", "a4")
+        except Exception as exc:  # reported by the assertions below
+            results["error"] = exc
+
+    t = threading.Thread(target=driver, daemon=True)
+    t.start()
+    res = _run(
+        path,
+        on_started=lambda i: info.update(run=i["run_id"], ep=i["endpoints"][0]),
+        progress=lambda p: step.update(k=p.step),
+    )
+    t.join(60)
+    assert "error" not in results, results.get("error")
+    for k in ("down", "kill"):
+        assert results[k].returncode == 0, results[k].stderr
+    s = res.summary
+    assert s["completed"], s["exit_reason"]
+    ev = {e["event"]: e["step"] for e in s["events"]}
+    k_down, k_kill = ev["link-down a2<->a7"], ev["kill a4"]
+    assert 40 < k_down < k_kill < steps, ev
+    announced = json.loads(results["kill"].stdout)["at"]
+    assert json.loads(results["down"].stdout)["at"] <= k_down and announced <= k_kill
+    print(
+        f"link-down announced at {json.loads(results['down'].stdout)['at']}, in force from {k_down}; "
+        f"kill announced at {announced}, in force from {k_kill}"
+    )
+    sim, ref = _simulated(path, faults=[{"at": k_down, "kind": "link-down", "link": ["a2", "a7"]}])
+    # the kill is a SIGKILL at a moment of its own: until the world's tick says so, others may wait for a4 in
+    # vain, so the run is simulate's (with the link-down) up to two steps before the step announced
+    upto = announced - 2
+    _assert_same(res.estimates[:upto], ref[:upto])
+    _, free = _simulated(path, faults=[])  # the link-down changed the estimates: its arcs went unused
+    a2 = load_scenario(path).av_ids.index("a2")
+    assert np.nanmax(np.abs(free[k_down + 1 : upto, a2] - ref[k_down + 1 : upto, a2])) > 1e-6
+    a4 = load_scenario(path).av_ids.index("a4")
+    assert not np.isfinite(res.estimates[k_kill:, a4]).any()
+    assert "a4" not in s["agents_reporting"]
+    for av, st in res.statuses.items():
+        assert "a4" not in st["heard_last"] and "a4" not in st["absent_last"], (av, st)
 
 
 def test_run_json_and_text_on_traffic_realtime(tmp_path):
