@@ -140,11 +140,14 @@ def test_lockstep_traffic_run_with_an_av_leaving_and_one_entering_late_equals_si
     assert s["per_av"]["a6"]["rmse_position"] == pytest.approx(sim["per_av"]["a6"]["rmse_position"], rel=1e-9)
 
 
-def test_lockstep_traffic_restarts_equal_simulate(tmp_path):
+def test_lockstep_traffic_restarts_and_pauses_equal_simulate(tmp_path):
     """A restarted AV is a new process that has lost its memory: it starts again from the initial belief,
-    in the run as in simulate (a5 killed then restarted, a3 restarted while alive).  Every (AV, step) equals
-    simulate to 1e-9; the last step before each kill or restart is unscored in both."""
+    in the run as in simulate (a5 killed then restarted, a3 restarted while alive); a paused one (a1) keeps
+    its belief.  Every (AV, step) equals simulate to 1e-9; the last step before each kill, pause or restart
+    is unscored in both (a1's posterior of step 9 reaches the world late, after its resume: not scored)."""
     faults = [
+        {"at": 10, "kind": "pause", "av": "a1"},
+        {"at": 16, "kind": "resume", "av": "a1"},
         {"at": 20, "kind": "kill", "av": "a5"},
         {"at": 25, "kind": "restart", "av": "a3"},
         {"at": 35, "kind": "restart", "av": "a5"},
@@ -155,13 +158,17 @@ def test_lockstep_traffic_restarts_equal_simulate(tmp_path):
     res = _run(path)
     s = res.summary
     assert s["completed"], s["exit_reason"]
-    assert [e["event"] for e in s["events"] if e["event"].split()[0] in ("kill", "restart")] == [
+    assert [e["event"] for e in s["events"] if e["event"].split()[0] in ("kill", "restart", "pause", "resume")] == [
+        "pause a1",
+        "resume a1",
         "kill a5",
         "restart a3",
         "restart a5",
     ]
     _assert_same(res.estimates, ref)
     a3, a5 = (load_scenario(path).av_ids.index(a) for a in ("a3", "a5"))
+    a1 = load_scenario(path).av_ids.index("a1")
+    assert not np.isfinite(ref[9:16, a1]).any() and np.isfinite(ref[16, a1]).any()
     assert not np.isfinite(ref[24, a3]).any() and not np.isfinite(ref[19:35, a5]).any()
     assert np.isfinite(ref[25:, a3]).any() and np.isfinite(ref[35:, a5]).any()
     assert sim["rmse_position"] != kept["rmse_position"]

@@ -185,3 +185,22 @@ def test_a_model_without_full_rank_process_noise_is_one_line(tmp_path, capsys):
     p.write_text(p.read_text().replace('kind = "singer"\ntau = 1.0\nsigma_a = 1.5', 'kind = "nca-paper"'))
     line = cli_error(capsys, p)
     assert ": model.kind: " in line and "full-rank" in line
+
+
+def test_link_faults_on_moving_traffic_name_any_two_avs(tmp_path):
+    """Without [network] links the radio may link any two AVs, so a link fault may name any pair (a live
+    one too: ``fault_arcs``); with links, only those."""
+    from itsobs_mesh.runtime import codec
+    from itsobs_mesh.runtime.fault_wire import FaultRequestError, fault_from_control
+
+    p = write(tmp_path)
+    p.write_text(p.read_text() + '[[fault]]\nat = 5\nkind = "link-down"\nlink = ["a", "b"]\n')
+    s = load_scenario(p)
+    assert s.fault_arcs() == {("a", "b"), ("b", "a")} and s.faults[0].link == ("a", "b")
+    f = fault_from_control(codec.Control("link-down", {"link": ["b", "a"]}), s, 7)
+    assert f.at == 7 and f.link == ("b", "a")
+    with pytest.raises(FaultRequestError, match="unknown AV 'z'"):
+        fault_from_control(codec.Control("link-down", {"link": ["a", "z"]}), s, 7)
+    model = load_scenario(ROOT / "deploy" / "scenarios" / "paper-fig1.toml")
+    with pytest.raises(FaultRequestError, match="no link b -> d"):
+        fault_from_control(codec.Control("link-down", {"link": ["b", "d"]}), model, 7)

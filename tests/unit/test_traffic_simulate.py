@@ -82,3 +82,31 @@ def test_vehicles_that_leave_the_road_are_events_and_no_longer_scored():
         else:
             i = s.av_ids.index(name)
             assert np.isnan(err[k:, i, :]).all()  # an AV that left is handled like a kill
+
+
+def _with_faults(faults):
+    import dataclasses
+
+    from itsobs_mesh.scenario import FaultSpec
+
+    return dataclasses.replace(
+        load_scenario(MERGE), faults=tuple(FaultSpec(at, kind, av=av) for at, kind, av in faults)
+    )
+
+
+def test_a_restarted_av_starts_from_the_initial_belief_and_its_step_before_is_unscored():
+    """Restart = a new process: its belief is the initial one again (the run's agents do the same), so it
+    differs from an AV that kept its memory; the step before a kill, pause or restart is not scored."""
+    steps = 40
+    free = simulate_traffic(_with_faults([]), steps=steps)
+    restarted = simulate_traffic(_with_faults([(20, "restart", "a3")]), steps=steps)
+    paused = simulate_traffic(
+        _with_faults([(10, "pause", "a1"), (15, "resume", "a1"), (30, "kill", "a2")]), steps=steps
+    )
+    a1, a2, a3 = (load_scenario(MERGE).av_ids.index(a) for a in ("a1", "a2", "a3"))
+    e0, er, ep = (r.scores["ci"].err for r in (free, restarted, paused))
+    assert np.isfinite(e0[19, a3]).any() and np.isnan(er[19, a3]).all()
+    np.testing.assert_array_equal(er[:19], e0[:19])
+    assert not np.allclose(er[20:, a3], e0[20:, a3], equal_nan=True)
+    assert np.isnan(ep[9:15, a1]).all() and np.isfinite(ep[8, a1]).any() and np.isfinite(ep[15, a1]).any()
+    assert np.isnan(ep[29:, a2]).all() and np.isfinite(ep[28, a2]).any()
