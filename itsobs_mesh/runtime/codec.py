@@ -728,7 +728,8 @@ class TrafficSnapshot:
     reads : (n, N) bool, who read whom at k;  ``trackable`` (n, N) bool.
     err : (n, N) position errors of the AVs' posteriors of k (NaN: not scored, inf: no estimate).
     estimates : (n, N, 2) their position estimates (NaN where none).
-    events : the step's events (road entries, blind alarms).
+    events : the step's events (faults in force from k, road entries, blind alarms).
+    kappa : (κ-link, κ-node) of the links that exist at k (capped as ``traffic/timeline.py`` caps them), or None.
     """
 
     step: int
@@ -740,9 +741,10 @@ class TrafficSnapshot:
     err: np.ndarray = field(repr=False)
     estimates: np.ndarray = field(repr=False)
     events: tuple[str, ...] = ()
+    kappa: tuple[int, int] | None = None
 
 
-_SNAPSHOT_FIELDS = frozenset({"k", "veh", "dl", "act", "rd", "tk", "err", "est", "ev"})
+_SNAPSHOT_FIELDS = frozenset({"k", "veh", "dl", "act", "rd", "tk", "err", "est", "ev", "kp"})
 
 
 def _raw(a: np.ndarray, dtype: str) -> dict:
@@ -783,6 +785,7 @@ def encode_traffic_snapshot(s: TrafficSnapshot) -> bytes:
             "err": _raw(s.err, "<f8"),
             "est": _raw(s.estimates, "<f8"),
             "ev": list(s.events),
+            "kp": None if s.kappa is None else [int(s.kappa[0]), int(s.kappa[1])],
         },
     )
 
@@ -808,6 +811,9 @@ def decode_traffic_snapshot(payload: bytes, *, avs: int | None = None, hdvs: int
     ev = o["ev"]
     if not isinstance(ev, list) or not all(type(e) is str for e in ev):
         raise CodecError("events: expected a list of strings")
+    kp = o["kp"]
+    if kp is not None and not (isinstance(kp, list) and len(kp) == 2 and all(type(x) is int and x >= 0 for x in kp)):
+        raise CodecError(f"kappa: expected null or [κ-link, κ-node] (integers >= 0), got {kp!r}")
     act = _from_raw(o["act"], "active", "|b1", (avs,))
     n = act.shape[0]
     reads = _from_raw(o["rd"], "reads", "|b1", (n, hdvs))
@@ -822,4 +828,5 @@ def decode_traffic_snapshot(payload: bytes, *, avs: int | None = None, hdvs: int
         _from_raw(o["err"], "err", "<f8", (n, N)),
         _from_raw(o["est"], "estimates", "<f8", (n, N, 2)),
         tuple(ev),
+        None if kp is None else (kp[0], kp[1]),
     )

@@ -7,9 +7,9 @@ step as a :class:`codec.TrafficSnapshot` on ``world/truth`` once that step's pos
 ticks later, and the last ones after the finals), while a recorder's token is present; the recorder
 writes it with ``recording/traffic.TrafficRecording`` — the writer of ``simulate --record``, one layout
 (the lanes, every vehicle, the delivered links, the sensing rays, each AV's estimates; errors, the
-trackable fraction and the events).  κ(k) is not in it: the runtime world computes κ after the run
-(``run --json`` reports its summary).  Faults on ``ctl/`` become events at their step; ``ctl/stop``,
-the world's or the launcher's token gone, or the last step written end it.
+trackable fraction, κ(k) and the events).  The faults are events of the snapshot of the step the world's
+ticks first applied them (a live fault can land after the ``at`` its ``ctl/fault`` announces), as in
+``run --json``; ``ctl/stop``, the world's or the launcher's token gone, or the last step written end it.
 """
 
 from __future__ import annotations
@@ -24,9 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from itsobs_mesh.fault_kind import FaultKind
 from itsobs_mesh.runtime import codec
-from itsobs_mesh.runtime.fault_wire import fault_from_control
 from itsobs_mesh.runtime.keys import Keys
 from itsobs_mesh.scenario import Scenario
 
@@ -106,7 +104,7 @@ class TrafficRecorderProcess:
             beliefs[i] = _Held(mean, np.isfinite(s.estimates[i]).all(axis=1))
         active = frozenset(a for a, on in zip(ids, s.active) if on)
         return _Frame(
-            s.step, s.vehicles, frozenset(s.delivered), s.reads, active, beliefs, s.trackable, s.err, None, s.events
+            s.step, s.vehicles, frozenset(s.delivered), s.reads, active, beliefs, s.trackable, s.err, s.kappa, s.events
         )
 
     def _dispatch(self, rec, what: str, key: str, payload: bytes) -> None:
@@ -127,9 +125,6 @@ class TrafficRecorderProcess:
                 if c.command == "stop":
                     self.reason = self.reason or "ctl/stop"
                     self.stop.set()
-                elif FaultKind.parse(c.command) is not None:
-                    f = fault_from_control(c, sc)
-                    rec.event(f.at, f.describe())
         except (codec.CodecError, ValueError) as exc:
             self.decode_errors += 1
             log.warning("recorder: dropped message on %s: %s", key, exc)

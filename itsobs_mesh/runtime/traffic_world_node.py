@@ -146,14 +146,14 @@ class TrafficWorldProcess(WorldProcess):
         k, _snap = prepared
         timeline = self.faults.timeline
         faults = timeline.state_at(k) if timeline.seq >= 0 else ArcFaults()
-        self._note_faults_in_force(k, timeline.seq)
+        in_force = self._note_faults_in_force(k, timeline.seq)
         # before the tick goes out: its AV's message of k (the posterior of k−1) may follow at once
         self.silenced[k] = [a in faults.silent or (a, k) in faults.fresh for a in self.ids]
         w = self.tw.resolve(faults)
         self.last_step = w
         self._truth_pub = truth_pub
         if self.live is not None and self.live.present("recorder"):
-            self._frames[k] = (w, self.tw.src.vehicles())
+            self._frames[k] = (w, self.tw.src.vehicles(), in_force)
         self.truth[k] = w.snap.hdv_truth
         self.present[k] = w.snap.hdv_present
         self.trackable[k] = w.trackable
@@ -210,25 +210,30 @@ class TrafficWorldProcess(WorldProcess):
         with self.cond:
             self._fault_text.setdefault(seq, text)
 
-    def _note_faults_in_force(self, k: int, seq: int) -> None:
-        """Every fault whose state a tick of step k first resolves under: ``fault_steps``."""
+    def _note_faults_in_force(self, k: int, seq: int) -> tuple[str, ...]:
+        """Every fault whose state a tick of step k first resolves under (``fault_steps``): their texts."""
         if seq <= self._seq_in_force:
-            return
+            return ()
         with self.cond:
-            for s in sorted(x for x in self._fault_text if self._seq_in_force < x <= seq):
-                self.fault_steps.append({"step": k, "seq": s, "event": self._fault_text[s]})
+            new = [(s, self._fault_text[s]) for s in sorted(self._fault_text) if self._seq_in_force < s <= seq]
+            self.fault_steps.extend({"step": k, "seq": s, "event": text} for s, text in new)
         self._seq_in_force = seq
+        return tuple(text for _, text in new)
 
     def _send_snapshot(self, k: int) -> None:
         """Step k for the recorder (``codec.TrafficSnapshot`` on ``world/truth``), if one records the run."""
         frame = self._frames.pop(k, None)
         if frame is None or self._truth_pub is None:
             return
-        w, vehicles = frame
+        w, vehicles, faults = frame
         with self.cond:
             err, est, active = self.err[k].copy(), self.est[k].copy(), self.active[k].copy()
+        # κ of the step for the map's plot, only while recording: cached per topology, 6.8 ms of CPU per step
+        # on dense-32, 0.1 ms on the merge (docs/decisions/traffic-runtime.md)
+        kappa = self.tw.red.kappa(w.live_existing, w.active)
+        events = faults + w.events  # simulate's order: the step's faults first
         snap = codec.TrafficSnapshot(
-            k, vehicles, tuple(sorted(w.delivered)), active, w.reads, w.trackable, err, est, w.events
+            k, vehicles, tuple(sorted(w.delivered)), active, w.reads, w.trackable, err, est, events, kappa
         )
         try:
             self._truth_pub.put(codec.encode_traffic_snapshot(snap))

@@ -211,12 +211,17 @@ def test_lockstep_traffic_run_with_live_link_down_and_kill(tmp_path):
         except Exception as exc:  # reported by the assertions below
             results["error"] = exc
 
+    from itsobs_mesh.runtime.recorder_node import launcher_extra
+    from itsobs_mesh.runtime.recording import read_recording
+
     t = threading.Thread(target=driver, daemon=True)
     t.start()
+    rrd = tmp_path / "live.rrd"
     res = _run(
         path,
         on_started=lambda i: info.update(run=i["run_id"], ep=i["endpoints"][0]),
         progress=lambda p: step.update(k=p.step),
+        extra=[launcher_extra(rrd)],
     )
     t.join(60)
     assert "error" not in results, results.get("error")
@@ -246,6 +251,10 @@ def test_lockstep_traffic_run_with_live_link_down_and_kill(tmp_path):
     assert "a4" not in s["agents_reporting"]
     for av, st in res.statuses.items():
         assert "a4" not in st["heard_last"] and "a4" not in st["absent_last"], (av, st)
+    # the recording has the faults at the same steps as run --json
+    assert res.summary["recording"]["ok"], res.summary["recording"]
+    faults = [(e.step, e.kind) for e in read_recording(rrd).events if e.kind in ("link-down", "kill")]
+    assert faults == [(k_down, "link-down"), (k_kill, "kill")], faults
 
 
 def test_run_json_and_text_on_traffic_realtime(tmp_path):
@@ -304,9 +313,10 @@ def test_run_record_writes_the_map_recording_of_simulate(tmp_path):
     for a in sc.av_ids:
         assert np.array_equal(got.mse[a].steps, sim.mse[a].steps), a
         np.testing.assert_allclose(got.mse[a].values, sim.mse[a].values, rtol=1e-9, atol=1e-12)
-    np.testing.assert_array_equal(
-        got.scalars["traffic/trackable_fraction"].values, sim.scalars["traffic/trackable_fraction"].values
-    )
+    for series in ("traffic/trackable_fraction", "traffic/kappa_link", "traffic/kappa_node"):
+        np.testing.assert_array_equal(got.scalars[series].steps, sim.scalars[series].steps, err_msg=series)
+        np.testing.assert_array_equal(got.scalars[series].values, sim.scalars[series].values, err_msg=series)
+    assert np.array_equal(got.scalars["traffic/kappa_link"].steps, every)  # κ(k) of every step
 
     def alarms(rec) -> list:
         return sorted((e.step, e.data["hdv"], tuple(e.data["avs"])) for e in rec.events if e.kind == "alarm")

@@ -4,6 +4,7 @@ belief while off the road, and takes lockstep ticks in order."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +153,13 @@ def test_traffic_tick_and_snapshot_round_trip_and_reject_garbage(setup):
     assert np.isinf(got.err).all() and got.active.tolist() == [True, False, True]
     with pytest.raises(codec.CodecError, match="active"):
         codec.decode_traffic_snapshot(codec.encode_traffic_snapshot(snap), avs=n + 1, hdvs=N)
+    assert got.kappa is None
+    with_kappa = dataclasses.replace(snap, kappa=(2, 1))
+    assert codec.decode_traffic_snapshot(codec.encode_traffic_snapshot(with_kappa), avs=n, hdvs=N).kappa == (2, 1)
+    with pytest.raises(codec.CodecError, match="kappa"):
+        codec.decode_traffic_snapshot(
+            codec.encode_traffic_snapshot(dataclasses.replace(snap, kappa=(-1, 0))), avs=n, hdvs=N
+        )
     # a belief message whose CI weight is not positive is refused
     y1, s1 = _readings(setup, 7, frac=1.0)
     b = ci_diffusion_step(setup.model, Belief.initial(setup.model, N), [], y1[None], s1[None])

@@ -230,7 +230,7 @@ class TrafficRecording:
             if col.size:
                 self._scalar(k, f"position_error/{h}", float(np.mean(col)))
         scored = np.isfinite(err) | np.isinf(err)
-        if frame.kappa is not None:  # None: a runtime recording (its world computes κ after the run)
+        if frame.kappa is not None:  # None: no κ for this step
             self._scalar(k, "traffic/kappa_link", float(frame.kappa[0]))
             self._scalar(k, "traffic/kappa_node", float(frame.kappa[1]))
         if scored.any():
@@ -249,10 +249,6 @@ class TrafficRecording:
         for path, (steps, values) in self._scalars.items():
             self.w.send_scalars(path, steps, values)
         self._scalars = {}
-
-    def event(self, k: int, text: str) -> None:
-        """An event of step k that is not in a frame (the runtime's faults, from ``ctl/``)."""
-        self._event(k, text)
 
     def _event(self, k: int, text: str) -> None:
         if m := _ALARM.match(text):
