@@ -624,6 +624,8 @@ class BeliefMessage:
     with ``trace`` (N,), tr P of each block it knows (NaN elsewhere) — the sender's CI weight, computed
     once by the sender (``Belief.trace``) instead of by every receiver from Ω (None: computed on encoding).
     A decoded message has the attributes of a ``Belief`` that fusion reads (info, vec, known, trace).
+    ``fresh``: the sender has taken no step yet (a new process: its belief is the initial one, no posterior
+    of k−1 for the world to score).
     """
 
     step: int
@@ -635,9 +637,10 @@ class BeliefMessage:
     sigma: np.ndarray = field(repr=False)
     sent_at: float = 0.0
     trace: np.ndarray | None = field(default=None, repr=False)
+    fresh: bool = False
 
 
-_BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at", "tr"})
+_BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at", "tr", "fr"})
 _BELIEF_PREFIX = _belief_prefix()
 
 
@@ -662,6 +665,7 @@ def encode_belief_message(m: BeliefMessage) -> bytes:
             "sg": pack_array(m.sigma),
             "at": float(m.sent_at),
             "tr": pack_array(np.where(known, trace, 0.0)),  # unknown blocks travel as 0
+            "fr": bool(m.fresh),
         },
     )
 
@@ -708,8 +712,13 @@ def decode_belief_message(
     trace = _unpack_array(o["tr"], "trace", (N,))
     if np.any(trace[known] <= 0):
         raise CodecError("trace: must be > 0 on every block it says it knows")
+    fresh = o["fr"]
+    if type(fresh) is not bool:
+        raise CodecError(f"fr: expected true or false, got {fresh!r}")
     readings = np.where(read[:, None], y, np.nan)
-    return BeliefMessage(step, who, info, vec, known, readings, sigma, _float(o, "at"), np.where(known, trace, np.nan))
+    return BeliefMessage(
+        step, who, info, vec, known, readings, sigma, _float(o, "at"), np.where(known, trace, np.nan), fresh
+    )
 
 
 # TrafficSnapshot (moving traffic, for the recorder) -------------------------------------

@@ -38,6 +38,7 @@ class WorldFaults:
         self.timeout = request_timeout
         self.timeline = FaultTimeline()
         self.applied: list[tuple[int, str]] = []
+        self.applied_seq: dict[int, str] = {}  # seq of each applied scheduled fault -> its text
         self.refused: list[tuple[int, str, str]] = []
 
     def update(self, c: codec.Control) -> None:
@@ -69,3 +70,5 @@ class WorldFaults:
             self.timeline.update(c)
             put_reliably(session, self.keys.ctl(CTL_FAULT), codec.encode_control(c))
             self.applied.append((step, f.describe()))
+            if isinstance(c.args.get("seq"), int):
+                self.applied_seq[c.args["seq"]] = f.describe()

@@ -14,7 +14,7 @@ arrays ``traffic/simulate.Score`` summarises for ``simulate`` — one implementa
 posterior of an AV's last step before a kill, pause or restart is left unscored, by simulate's rule
 (``traffic/simulate.py``): its next message is the one that would carry it, and a killed or replaced
 process never sends it (a resumed one does, late).  A restarted AV's first message carries its initial
-belief, not a posterior.
+belief, not a posterior: it says so (``BeliefMessage.fresh``) and is not scored.
 
 Faults: a live fault (``inject``) reaches the world on ``ctl/fault`` while it runs, so the step it takes
 effect from is the first tick the world resolves under it, which can be later than the ``at`` the
@@ -116,7 +116,7 @@ class TrafficWorldProcess(WorldProcess):
     def _score(self, i: int, k: int, b: codec.BeliefMessage) -> None:
         """AV i's posterior of step k, if it took step k: position errors, estimates and NEES (simulate's
         ``traffic/simulate._score``)."""
-        if k < 1 or not self.active[k, i] or self.silenced[k + 1, i]:
+        if k < 1 or b.fresh or not self.active[k, i] or self.silenced[k + 1, i]:
             return
         if np.isfinite(self.err[k, i]).any() or np.isinf(self.err[k, i]).any():
             return
@@ -215,7 +215,8 @@ class TrafficWorldProcess(WorldProcess):
         if seq <= self._seq_in_force:
             return ()
         with self.cond:
-            new = [(s, self._fault_text[s]) for s in sorted(self._fault_text) if self._seq_in_force < s <= seq]
+            texts = {**self.faults.applied_seq, **self._fault_text}  # the scheduled ones, and what ctl/fault said
+            new = [(s, texts[s]) for s in sorted(texts) if self._seq_in_force < s <= seq]
             self.fault_steps.extend({"step": k, "seq": s, "event": text} for s, text in new)
         self._seq_in_force = seq
         return tuple(text for _, text in new)

@@ -297,7 +297,11 @@ def test_run_record_writes_the_map_recording_of_simulate(tmp_path):
     from itsobs_mesh.runtime.recording import read_recording
 
     steps = 60  # the merge raises its first blind alarms at step 41
-    path = _merge(tmp_path, steps)
+    faults = [
+        {"at": 20, "kind": "partition", "avs": ["a0", "a1", "a2", "a3"]},
+        {"at": 30, "kind": "heal", "avs": ["a0", "a1", "a2", "a3"]},
+    ]
+    path = _merge(tmp_path, steps, faults)
     sim_file, run_file = tmp_path / "sim.rrd", tmp_path / "run.rrd"
     assert main(["simulate", str(path), "--record", str(sim_file), "--json"]) == 0
     res = _run(path, extra=[launcher_extra(run_file)])
@@ -322,3 +326,8 @@ def test_run_record_writes_the_map_recording_of_simulate(tmp_path):
         return sorted((e.step, e.data["hdv"], tuple(e.data["avs"])) for e in rec.events if e.kind == "alarm")
 
     assert alarms(got) == alarms(sim) and alarms(sim)
+
+    def faults_of(rec) -> list:
+        return [(e.step, e.kind) for e in rec.events if e.kind in ("partition", "heal")]
+
+    assert faults_of(got) == faults_of(sim) == [(20, "partition"), (30, "heal")]

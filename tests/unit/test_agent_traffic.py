@@ -76,6 +76,7 @@ def test_uses_exactly_the_senders_its_tick_names(setup):
     out = core.poll(0.0)
     mine = _published(out)
     assert len(mine) == 1 and mine[0].step == 1  # its message of step 1 (its initial belief, its readings)
+    assert mine[0].fresh  # no step taken yet: no posterior for the world to score (a new process's too)
     assert [a.to for a in out if isinstance(a, Publish)] == [("a1", "a3")]  # put to the AVs in range
     assert core.inbound_key("a1") == keys.to("a1", "a0")  # it hears only what others put to it
     assert core.awaited() == (1, frozenset({"a1"}))  # it waits for a1 only
@@ -105,8 +106,12 @@ def test_off_the_road_it_keeps_its_belief_and_sends_its_last_posterior_once(setu
         sent += _published(core.poll(0.0))
     assert core.k == 3 and core.belief is after1
     # the first idle tick carries the posterior of step 1 to the world; the second sends nothing
-    assert [m.step for m in sent] == [2]
+    assert [m.step for m in sent] == [2] and not sent[0].fresh
     np.testing.assert_array_equal(sent[0].info, after1.info)
+    back = codec.decode_belief_message(codec.encode_belief_message(sent[0]), sender="a0")
+    assert back.fresh is False
+    fresh = codec.decode_belief_message(codec.encode_belief_message(dataclasses.replace(sent[0], fresh=True)))
+    assert fresh.fresh is True
 
 
 def test_lockstep_ticks_are_taken_in_order_and_the_final_is_sent(setup):

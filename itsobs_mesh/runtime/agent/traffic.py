@@ -7,7 +7,9 @@ message.  Its message of step k is a :class:`codec.BeliefMessage` (its CI poster
 range readings of step k); its step is ``estimation/ci_diffusion.ci_diffusion_step``, the function
 ``simulate`` calls, on its own posterior, the senders' posteriors and every reading it holds.  A tick
 that says it is not on the road (not yet, no more, or paused by a fault) makes it keep its belief; the
-first such tick after a step it took still carries its posterior to the world, which scores it.
+first such tick after a step it took still carries its posterior to the world, which scores it.  Until
+it has taken a step (a restarted process, or one not yet on the road) its messages say they are ``fresh``:
+its belief is the initial one, no posterior for the world to score.
 """
 
 from __future__ import annotations
@@ -86,6 +88,7 @@ class TrafficAgentCore(AgentCore):
         self._no_readings = np.full((N, p), np.nan)
         self._no_sigma = np.ones(N)
         self._stepped = False  # took the step before: its next message carries a posterior the world scores
+        self._took_step = False  # took any step (or predicted one): its belief is a posterior, not the initial one
         self.active_steps = 0
 
         def decode(payload: bytes, sender: str) -> codec.BeliefMessage:
@@ -136,12 +139,16 @@ class TrafficAgentCore(AgentCore):
             if t is not None and t.traffic.active:
                 self.belief = ci_diffusion_step(self.fm, self.belief, [], self._no_readings[:0], self._no_sigma[:0])
                 self.counters.predicted_only += 1
+                self._took_step = True
 
     def _message(self, r: codec.SensorReading, fresh: bool = False) -> codec.BeliefMessage:
         t = r.traffic
         y, sigma = (t.readings, t.sigma) if t.active else (self._no_readings, self._no_sigma)
         b = self.belief
-        return codec.BeliefMessage(r.step, self.me, b.info, b.vec, b.known, y, sigma, trace=b.trace)
+        # no step taken yet (on the road late, or a restarted process): its initial belief is no posterior
+        return codec.BeliefMessage(
+            r.step, self.me, b.info, b.vec, b.known, y, sigma, trace=b.trace, fresh=not self._took_step
+        )
 
     def _begin_wait(self, now: float, out: list[Action]) -> None:
         st = self._step
@@ -180,6 +187,7 @@ class TrafficAgentCore(AgentCore):
                 np.stack([t.sigma, *(m.sigma for m in heard)]),
             )
             self.active_steps += 1
+            self._took_step = True
         self._stepped = t.active
         self.k = step
         self.inbox.drop_messages_through(step)
