@@ -624,6 +624,8 @@ class BeliefMessage:
     with ``trace`` (N,), tr P of each block it knows (NaN elsewhere) — the sender's CI weight, computed
     once by the sender (``Belief.trace``) instead of by every receiver from Ω (None: computed on encoding).
     A decoded message has the attributes of a ``Belief`` that fusion reads (info, vec, known, trace).
+    ``fresh``: the sender has taken no step yet (a new process: its belief is the initial one, no posterior
+    of k−1 for the world to score).
     """
 
     step: int
@@ -635,9 +637,10 @@ class BeliefMessage:
     sigma: np.ndarray = field(repr=False)
     sent_at: float = 0.0
     trace: np.ndarray | None = field(default=None, repr=False)
+    fresh: bool = False
 
 
-_BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at", "tr"})
+_BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at", "tr", "fr"})
 _BELIEF_PREFIX = _belief_prefix()
 
 
@@ -662,6 +665,7 @@ def encode_belief_message(m: BeliefMessage) -> bytes:
             "sg": pack_array(m.sigma),
             "at": float(m.sent_at),
             "tr": pack_array(np.where(known, trace, 0.0)),  # unknown blocks travel as 0
+            "fr": bool(m.fresh),
         },
     )
 
@@ -708,8 +712,13 @@ def decode_belief_message(
     trace = _unpack_array(o["tr"], "trace", (N,))
     if np.any(trace[known] <= 0):
         raise CodecError("trace: must be > 0 on every block it says it knows")
+    fresh = o["fr"]
+    if type(fresh) is not bool:
+        raise CodecError(f"fr: expected true or false, got {fresh!r}")
     readings = np.where(read[:, None], y, np.nan)
-    return BeliefMessage(step, who, info, vec, known, readings, sigma, _float(o, "at"), np.where(known, trace, np.nan))
+    return BeliefMessage(
+        step, who, info, vec, known, readings, sigma, _float(o, "at"), np.where(known, trace, np.nan), fresh
+    )
 
 
 # TrafficSnapshot (moving traffic, for the recorder) -------------------------------------
@@ -728,7 +737,8 @@ class TrafficSnapshot:
     reads : (n, N) bool, who read whom at k;  ``trackable`` (n, N) bool.
     err : (n, N) position errors of the AVs' posteriors of k (NaN: not scored, inf: no estimate).
     estimates : (n, N, 2) their position estimates (NaN where none).
-    events : the step's events (road entries, blind alarms).
+    events : the step's events (faults in force from k, road entries, blind alarms).
+    kappa : (κ-link, κ-node) of the links that exist at k (capped as ``traffic/timeline.py`` caps them), or None.
     """
 
     step: int
@@ -740,9 +750,10 @@ class TrafficSnapshot:
     err: np.ndarray = field(repr=False)
     estimates: np.ndarray = field(repr=False)
     events: tuple[str, ...] = ()
+    kappa: tuple[int, int] | None = None
 
 
-_SNAPSHOT_FIELDS = frozenset({"k", "veh", "dl", "act", "rd", "tk", "err", "est", "ev"})
+_SNAPSHOT_FIELDS = frozenset({"k", "veh", "dl", "act", "rd", "tk", "err", "est", "ev", "kp"})
 
 
 def _raw(a: np.ndarray, dtype: str) -> dict:
@@ -783,6 +794,7 @@ def encode_traffic_snapshot(s: TrafficSnapshot) -> bytes:
             "err": _raw(s.err, "<f8"),
             "est": _raw(s.estimates, "<f8"),
             "ev": list(s.events),
+            "kp": None if s.kappa is None else [int(s.kappa[0]), int(s.kappa[1])],
         },
     )
 
@@ -808,6 +820,9 @@ def decode_traffic_snapshot(payload: bytes, *, avs: int | None = None, hdvs: int
     ev = o["ev"]
     if not isinstance(ev, list) or not all(type(e) is str for e in ev):
         raise CodecError("events: expected a list of strings")
+    kp = o["kp"]
+    if kp is not None and not (isinstance(kp, list) and len(kp) == 2 and all(type(x) is int and x >= 0 for x in kp)):
+        raise CodecError(f"kappa: expected null or [κ-link, κ-node] (integers >= 0), got {kp!r}")
     act = _from_raw(o["act"], "active", "|b1", (avs,))
     n = act.shape[0]
     reads = _from_raw(o["rd"], "reads", "|b1", (n, hdvs))
@@ -822,4 +837,5 @@ def decode_traffic_snapshot(payload: bytes, *, avs: int | None = None, hdvs: int
         _from_raw(o["err"], "err", "<f8", (n, N)),
         _from_raw(o["est"], "estimates", "<f8", (n, N, 2)),
         tuple(ev),
+        None if kp is None else (kp[0], kp[1]),
     )

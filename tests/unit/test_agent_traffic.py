@@ -4,6 +4,7 @@ belief while off the road, and takes lockstep ticks in order."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -75,6 +76,7 @@ def test_uses_exactly_the_senders_its_tick_names(setup):
     out = core.poll(0.0)
     mine = _published(out)
     assert len(mine) == 1 and mine[0].step == 1  # its message of step 1 (its initial belief, its readings)
+    assert mine[0].fresh  # no step taken yet: no posterior for the world to score (a new process's too)
     assert [a.to for a in out if isinstance(a, Publish)] == [("a1", "a3")]  # put to the AVs in range
     assert core.inbound_key("a1") == keys.to("a1", "a0")  # it hears only what others put to it
     assert core.awaited() == (1, frozenset({"a1"}))  # it waits for a1 only
@@ -104,8 +106,12 @@ def test_off_the_road_it_keeps_its_belief_and_sends_its_last_posterior_once(setu
         sent += _published(core.poll(0.0))
     assert core.k == 3 and core.belief is after1
     # the first idle tick carries the posterior of step 1 to the world; the second sends nothing
-    assert [m.step for m in sent] == [2]
+    assert [m.step for m in sent] == [2] and not sent[0].fresh
     np.testing.assert_array_equal(sent[0].info, after1.info)
+    back = codec.decode_belief_message(codec.encode_belief_message(sent[0]), sender="a0")
+    assert back.fresh is False
+    fresh = codec.decode_belief_message(codec.encode_belief_message(dataclasses.replace(sent[0], fresh=True)))
+    assert fresh.fresh is True
 
 
 def test_lockstep_ticks_are_taken_in_order_and_the_final_is_sent(setup):
@@ -152,6 +158,13 @@ def test_traffic_tick_and_snapshot_round_trip_and_reject_garbage(setup):
     assert np.isinf(got.err).all() and got.active.tolist() == [True, False, True]
     with pytest.raises(codec.CodecError, match="active"):
         codec.decode_traffic_snapshot(codec.encode_traffic_snapshot(snap), avs=n + 1, hdvs=N)
+    assert got.kappa is None
+    with_kappa = dataclasses.replace(snap, kappa=(2, 1))
+    assert codec.decode_traffic_snapshot(codec.encode_traffic_snapshot(with_kappa), avs=n, hdvs=N).kappa == (2, 1)
+    with pytest.raises(codec.CodecError, match="kappa"):
+        codec.decode_traffic_snapshot(
+            codec.encode_traffic_snapshot(dataclasses.replace(snap, kappa=(-1, 0))), avs=n, hdvs=N
+        )
     # a belief message whose CI weight is not positive is refused
     y1, s1 = _readings(setup, 7, frac=1.0)
     b = ci_diffusion_step(setup.model, Belief.initial(setup.model, N), [], y1[None], s1[None])
