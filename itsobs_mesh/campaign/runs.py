@@ -218,7 +218,8 @@ def phase_transient(scenario: Scenario, phase: Phase, verdict: dict, mse: np.nda
     predicted steady state; inf when the design does not certify the topology."""
     if not verdict["certified"]:
         return float("inf")
-    predicted = np.nanmean(verdict["predicted"], axis=1)
+    per_av = verdict["predicted"]
+    predicted = np.nanmean(per_av[np.isfinite(per_av).any(axis=1)], axis=1)  # a dead AV's row is all NaN
     finite = predicted[np.isfinite(predicted)]
     if not finite.size:
         return float("inf")
