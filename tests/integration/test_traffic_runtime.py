@@ -63,7 +63,11 @@ def _run(path: Path, **kw):
 
 def _assert_same(est: np.ndarray, ref: np.ndarray) -> None:
     assert est.shape == ref.shape
-    assert np.array_equal(np.isfinite(est), np.isfinite(ref)), "scored estimates at other (step, AV, HDV) than simulate"
+    differ = np.argwhere(np.isfinite(est) != np.isfinite(ref))
+    assert not differ.size, (
+        "scored estimates at other (step, AV, HDV) than simulate; (step, av, hdv, axis) run-only/simulate-only: "
+        f"{[tuple(int(x) for x in d) + (bool(np.isfinite(est[tuple(d)])),) for d in differ[:12]]}"
+    )
     both = np.isfinite(est)
     assert both.sum() > 1000
     diff = np.abs(est[both] - ref[both]).max()
