@@ -74,21 +74,16 @@ class TrafficWorldProcess(WorldProcess):
         self.tw.close()
 
     # ----------------------------------------------------------------- the AVs' messages: the score
-    def _record(self, key: str, leaf: str, payload: bytes) -> None:
-        av = self.keys.av_of(key, leaf)
-        if av not in self.idx:
-            self._bad(key, "not the key of a scenario AV")
-            return
+    def _decode(self, payload: bytes, av: str) -> codec.BeliefMessage:
         N, m, p = self.shape
-        try:
-            b = codec.decode_belief_message(payload, sender=av, hdvs=N, m=m, p=p)
-        except codec.CodecError as exc:
-            self._bad(key, str(exc))
+        return codec.decode_belief_message(payload, sender=av, hdvs=N, m=m, p=p)
+
+    def _record(self, key: str, leaf: str, payload: bytes) -> None:
+        got = self._admit(key, leaf, payload)
+        if got is None:
             return
+        av, b = got
         s = b.step
-        if not 1 <= s <= self.steps + 1 or (leaf == "final") != (s == self.steps + 1):
-            self._bad(key, f"step {s} out of range for a {leaf} message of a {self.steps}-step run")
-            return
         i = self.idx[av]
         if leaf == "final":
             with self.cond:
@@ -105,13 +100,7 @@ class TrafficWorldProcess(WorldProcess):
             return
         self._score(i, s - 1, b)
         with self.cond:
-            self.per_step_msgs[s] += 1
-            self.latest[av] = max(self.latest[av], s)
-            awaited = self._awaited
-            if s == self.k and awaited is not None and av in awaited:
-                awaited.discard(av)
-                if not awaited:
-                    self.cond.notify_all()
+            self._count_in(av, s)
 
     def _score(self, i: int, k: int, b: codec.BeliefMessage) -> None:
         """AV i's posterior of step k, if it took step k: position errors, estimates and NEES (simulate's

@@ -140,33 +140,51 @@ class WorldProcess:
         self.truth[0] = self.world.x
 
     # ----------------------------------------------------------------- callbacks
-    def _record(self, key: str, leaf: str, payload: bytes) -> None:
+    def _decode(self, payload: bytes, av: str):
+        """AV ``av``'s message (CodecError if it is not one)."""
+        return codec.decode_av_message(payload, sender=av, dim=self.dim, measurement=False)
+
+    def _admit(self, key: str, leaf: str, payload: bytes):
+        """(AV, message) when ``key`` is a scenario AV's and its message decodes and names a step in range for
+        ``leaf``; else None, the message dropped and counted (``_bad``)."""
         av = self.keys.av_of(key, leaf)
         if av not in self.idx:
             self._bad(key, "not the key of a scenario AV")
-            return
+            return None
         try:
-            m = codec.decode_av_message(payload, sender=av, dim=self.dim, measurement=False)
+            m = self._decode(payload, av)
         except codec.CodecError as exc:
             self._bad(key, str(exc))
-            return
+            return None
         s = m.step
         if not 1 <= s <= self.steps + 1 or (leaf == "final") != (s == self.steps + 1):
             self._bad(key, f"step {s} out of range for a {leaf} message of a {self.steps}-step run")
+            return None
+        return av, m
+
+    def _count_in(self, av: str, s: int) -> None:
+        """AV ``av``'s message of step ``s`` is in: the lockstep barrier's bookkeeping (call under cond)."""
+        self.per_step_msgs[s] += 1
+        self.latest[av] = max(self.latest[av], s)
+        awaited = self._awaited
+        if s == self.k and awaited is not None and av in awaited:
+            awaited.discard(av)
+            if not awaited:
+                self.cond.notify_all()  # the last one the barrier waits for
+
+    def _record(self, key: str, leaf: str, payload: bytes) -> None:
+        got = self._admit(key, leaf, payload)
+        if got is None:
             return
+        av, m = got
         if leaf == "final":
             self._record_final(key, av, m)
             return
+        s = m.step
         with self.cond:
             if not (m.fresh or self.faults.fresh_step(av, s)):  # a restarting AV's first message carries
                 self.est[s - 1, self.idx[av]] = m.estimate  # the estimate of step s, not s-1
-            self.per_step_msgs[s] += 1
-            self.latest[av] = max(self.latest[av], s)
-            awaited = self._awaited
-            if s == self.k and awaited is not None and av in awaited:
-                awaited.discard(av)
-                if not awaited:
-                    self.cond.notify_all()  # the last one the barrier waits for
+            self._count_in(av, s)
 
     def _record_final(self, key: str, av: str, m: codec.AvMessage) -> None:
         """AV ``av``'s final ``m`` is scored if it comes after the last tick went out and is its first
