@@ -14,6 +14,14 @@ The honest run's line gives its isolations (false alarms: must be 0) and the lar
 
     PYTHONPATH=. python3 benchmarks/bench_attacks.py [--scenarios paper-fig1 platoon-16 highway-32]
         [--when 1 settled fault] [--lies velocity position]
+
+``--only cost``: the detector's price instead, side by side in one run: per scenario the CPU time
+(``time.process_time``) of ``simulate`` with the detector (the default) and without it (``isolate=False``),
+alternated ``--reps`` times, the smallest of each (a shared machine's load only adds); then the detector's
+one-off setup (its yardstick, ``design.liar_yardstick.computed_liar_yardstick``, as a cold cache computes it)
+and the per-step price after the forecast has converged.
+
+    PYTHONPATH=. python3 benchmarks/bench_attacks.py --only cost [--cost-steps paper-fig1=3000 ...]
 """
 
 from __future__ import annotations
@@ -65,8 +73,43 @@ def _link_fault(scn, params, liar: str, at: int):
     return None
 
 
+COST_STEPS = {"paper-fig1": 3000, "platoon-16": 3000, "highway-32": 300}
+
+
+def cost(names, steps_of: dict, reps: int) -> None:
+    """The detector-on / detector-off CPU ratio of simulate per scenario (module docstring)."""
+    from itsobs_mesh.design.liar_yardstick import computed_liar_yardstick
+
+    for name in names:
+        scn = load_scenario(ROOT / "deploy" / "scenarios" / f"{name}.toml")
+        design = default_design(scn)
+        params = design.params(scn, liars=True)  # the yardstick from the design cache (or computed once here)
+        steps = steps_of.get(name, COST_STEPS.get(name, 2000))
+        t = time.process_time()
+        computed_liar_yardstick(scn, design, params.A)
+        setup = time.process_time() - t
+        on, off = [], []
+        for _ in range(reps):
+            t = time.process_time()
+            simulate(scn, design=design, steps=steps, isolate=False)
+            off.append(time.process_time() - t)
+            t = time.process_time()
+            r = simulate(scn, design=design, steps=steps)
+            on.append(time.process_time() - t)
+        verdicts = len(r.isolations) + len(r.suspicions)
+        print(
+            f"{name}: {steps} steps, CPU detector off {min(off):.2f} s, on {min(on):.2f} s: x{min(on) / min(off):.3f} "
+            f"(smallest of {reps}; {1e3 * (min(on) - min(off)) / steps:.3f} ms per step more); verdicts {verdicts}; "
+            f"uncached yardstick (one-off) {setup:.1f} s",
+            flush=True,
+        )
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", choices=["cost"], help="cost: the detector's CPU price instead of the attack table")
+    ap.add_argument("--reps", type=int, default=3, help="--only cost: alternated runs per scenario")
+    ap.add_argument("--cost-steps", nargs="*", default=[], metavar="NAME=STEPS", help="--only cost: run lengths")
     ap.add_argument("--scenarios", nargs="+", default=["paper-fig1", "platoon-16", "highway-32"])
     ap.add_argument("--when", nargs="+", default=["1", "settled", "fault"], choices=["1", "settled", "fault"])
     ap.add_argument("--lies", nargs="+", default=None, help="substrings of the lies to run (default: all)")
@@ -74,6 +117,9 @@ def main(argv=None) -> int:
     ap.add_argument("--after", type=int, default=1000, help="steps run after the lie begins")
     ap.add_argument("--window", type=int, default=500, help="the last steps the MSE is measured over")
     a = ap.parse_args(argv)
+    if a.only == "cost":
+        cost(a.scenarios, {k: int(v) for k, v in (x.split("=", 1) for x in a.cost_steps)}, a.reps)
+        return 0
     for name in a.scenarios:
         base_scn = load_scenario(ROOT / "deploy" / "scenarios" / f"{name}.toml")
         design = default_design(base_scn)

@@ -73,13 +73,29 @@ State, per AV (plain arrays, so a batched engine can mirror it):
 
 from __future__ import annotations
 
+import copy
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
+import scipy.sparse
 
 ROUNDING_TOL = 1e-6  # |δ_c| within this × (1 + |A x̂_i|_c) beyond G σ_c is rounding (σ_c ≈ 0: a state the design fixes)
 LIAR_SIGMAS = 10.0  # G: P(|δ_c| > 10 σ_c) = 1.5e-23 per component of a Gaussian δ (module docstring)
+
+
+def pair_sd(Ah: np.ndarray, P: np.ndarray, a: int) -> np.ndarray:
+    """(..., a, a, m): σ of each component of A_h(e_j − e_i) for every pair of the ``a`` AVs of P (..., a·m, a·m).
+
+    Component c: var = Y_ii + Y_jj − Y_ij − Y_ji with Y_ij = a_c P_ij a_cᵀ, a_c row c of A_h."""
+    m = Ah.shape[0]
+    lead = P.shape[:-2]
+    P6 = P.reshape(lead + (a, m, a, m)).swapaxes(-3, -2)  # (..., i, j, m, m) = P_ij
+    Y = np.sum((P6 @ Ah.T) * Ah.T, axis=-2)  # (..., i, j, c) = Σ_ab A_ca P_ij,ab A_cb
+    D = np.diagonal(Y, axis1=-3, axis2=-2).swapaxes(-1, -2)  # (..., i, c)
+    var = D[..., :, None, :] + D[..., None, :, :] - Y - Y.swapaxes(-3, -2)
+    return np.sqrt(np.clip(var, 0.0, None))
 
 
 def disagreement_sd(
@@ -93,19 +109,18 @@ def disagreement_sd(
     N, m = A.shape[0], A.shape[1]
     alive = np.arange(n) if alive is None else np.asarray(alive)
     a = len(alive)
+    full = a == n
     out = np.zeros((n, n, N * m))
     for h in range(N):
         P = np.asarray(joint_cov[h])
         if not np.all(np.isfinite(P)):
             out[np.ix_(alive, alive)] = np.inf
             continue
-        Ah = A[h]
-        # δ = A (e_j − e_i): its covariance A (P_jj + P_ii − P_ij − P_ji) Aᵀ, for every pair at once
-        blocks = P.reshape(a, m, a, m).transpose(0, 2, 1, 3)  # [r, s] = P_rs (m, m)
-        Pii = blocks[np.arange(a), np.arange(a)]  # (a, m, m)
-        S = Pii[:, None] + Pii[None, :] - blocks - blocks.transpose(1, 0, 3, 2)
-        var = np.clip(np.sum((Ah @ S) * Ah, axis=-1), 0.0, None)  # the diagonal of A S Aᵀ per pair
-        out[np.ix_(alive, alive, np.arange(h * m, (h + 1) * m))] = np.sqrt(var)
+        sd = pair_sd(A[h], P, a)
+        if full:
+            out[:, :, h * m : (h + 1) * m] = sd
+        else:
+            out[np.ix_(alive, alive, np.arange(h * m, (h + 1) * m))] = sd
     out[np.arange(n), np.arange(n)] = 0.0
     return out
 
@@ -143,21 +158,32 @@ class LiarDetector:
     calls: int = 0
 
     def __post_init__(self) -> None:
-        self.isolated_at = np.full(self.sigma.shape[0], -1, dtype=np.int64)
-        self.suspected_at = np.full(self.sigma.shape[0], -1, dtype=np.int64)
+        n = self.sigma.shape[0]
+        self.isolated_at = np.full(n, -1, dtype=np.int64)
+        self.suspected_at = np.full(n, -1, dtype=np.int64)
         if self.isolable is None:
-            self.isolable = np.ones(self.sigma.shape[0], dtype=bool)
+            self.isolable = np.ones(n, dtype=bool)
+        N, m = self.A.shape[0], self.A.shape[1]
+        big = np.zeros((N * m, N * m))
+        for h in range(N):
+            big[h * m : (h + 1) * m, h * m : (h + 1) * m] = self.A[h]
+        self._AT = np.ascontiguousarray(big.T)  # x @ _AT = the model's prediction of x, all HDVs at once
+        self._Gsigma = self.sigmas * self.sigma
+        self._gone: set[int] = set()  # judged no more: isolated or suspected
+        self._isolated: tuple[int, ...] = ()
 
     def restart(self) -> None:
         """Forget every verdict (a new process)."""
         self.isolated_at[:] = -1
         self.suspected_at[:] = -1
+        self._gone = set()
+        self._isolated = ()
         self.peak = 0.0
         self.calls = 0
         self.suspended = False
 
     def isolated(self) -> tuple[int, ...]:
-        return tuple(int(j) for j in np.flatnonzero(self.isolated_at >= 0))
+        return self._isolated
 
     def suspected(self) -> tuple[int, ...]:
         return tuple(int(j) for j in np.flatnonzero(self.suspected_at >= 0))
@@ -171,30 +197,45 @@ class LiarDetector:
     ) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """Judge this step's ``heard`` = {j: x̂_{j,k-1}} against ``own`` = x̂_{me,k-1}; returns the
         neighbours isolated and those newly suspected at this step (neither is judged again).
-        ``forecast``: (n, N·m) the forecast σ of row ``me`` for this step (the threshold is the larger of
-        it and the floor ``sigma``), None while the forecast waits out a rejoin (nothing is judged), True:
-        the floor alone.  ``survives(j)``: whether the design survives losing j on the network of this step
+        ``forecast``: (n, N·m) the σ of row ``me`` for this step, the larger of the forecast and the floor
+        ``sigma`` (``DisagreementForecast.sd`` with its ``floor`` gives that), None while the forecast waits
+        out a rejoin (nothing is judged), True: the floor alone.  ``survives(j)``: whether the design survives losing j on the network of this step
         (``DisagreementForecast.survives``; after a fault it may not); None: ``isolable``."""
         self.calls += 1
-        js = [j for j in heard if j != self.me and self.isolated_at[j] < 0 and self.suspected_at[j] < 0]
-        if not js or self.suspended or forecast is None:
+        if self.suspended or forecast is None or not heard:
             return (), ()
-        N, m = self.A.shape[0], self.A.shape[1]
-        D = np.array([heard[j] for j in js]) - own  # (J, N·m)
-        delta = np.einsum("hab,jhb->jha", self.A, D.reshape(len(js), N, m)).reshape(len(js), -1)
-        sd = self.sigma[js] if forecast is True else np.maximum(self.sigma[js], np.asarray(forecast)[js])
+        me, gone = self.me, self._gone
+        js = [j for j in heard if j != me and j not in gone]
+        if not js:
+            return (), ()
+        # δ_j = A (x̂_j − x̂_me) for every heard j at once (one product), against G σ + rounding
+        AT = self._AT
+        pred = own @ AT
+        delta = np.array([heard[j] for j in js]) @ AT
+        delta -= pred
+        np.abs(delta, out=delta)
+        thr = self._Gsigma[js] if forecast is True else self.sigmas * forecast[js]  # (the forecast is floored)
         # rounding is no lie: a component the design predicts (nearly) exactly gets a relative tolerance
-        own_pred = np.einsum("hab,hb->ha", self.A, own.reshape(N, m)).reshape(-1)
-        q = np.abs(delta) / (self.sigmas * sd + ROUNDING_TOL * (1.0 + np.abs(own_pred)))  # > 1: outside
-        worst = q.max(axis=1)
-        out = [j for j, w in zip(js, worst) if not w <= 1.0]  # (NaN is outside too)
+        np.abs(pred, out=pred)
+        pred *= ROUNDING_TOL
+        pred += ROUNDING_TOL
+        thr += pred
+        delta /= thr
+        worst = delta.max(axis=1)  # > 1: outside (NaN too)
+        top = float(worst.max())
+        if top <= 1.0:  # the honest case: nobody outside
+            if top > self.peak:
+                self.peak = top
+            return (), ()
+        out = [j for j, w in zip(js, worst) if not w <= 1.0]
         ok = {j: (self.isolable[j] if survives is None else survives(j)) for j in out}
         new = tuple(j for j in out if ok[j])
         sus = tuple(j for j in out if not ok[j])
         self.isolated_at[list(new)] = self.calls
         self.suspected_at[list(sus)] = self.calls
-        if out:  # one liar per neighbourhood; a kept liar's lie is averaged in (module docstring)
-            self.suspended = True
+        self._gone.update(out)
+        self._isolated = tuple(int(j) for j in np.flatnonzero(self.isolated_at >= 0))
+        self.suspended = True  # one liar per neighbourhood; a kept liar's lie is averaged in (module docstring)
         honest = worst[[w <= 1.0 for w in worst]]
         if honest.size and float(honest.max()) > self.peak:
             self.peak = float(honest.max())
@@ -204,6 +245,8 @@ class LiarDetector:
 Topology = tuple[frozenset, frozenset, frozenset]  # (silent AVs, blocked arcs among the others, AVs restarted)
 NOMINAL: Topology = (frozenset(), frozenset(), frozenset())
 CONVERGED_TOL = 1e-12  # the recursion stops iterating once a step changes P by less than this, relatively
+AHEAD_ELEMENTS = 1 << 17  # σ of this many components computed at once on an unchanged network (DisagreementForecast)
+SPARSE_MIN, SPARSE_DENSITY = 48, 0.3  # Φ this large and this sparse is propagated as a sparse product
 
 
 def step_topology(
@@ -226,7 +269,9 @@ def _rejoins(before: Topology, after: Topology) -> bool:
 
 class DisagreementForecast:
     """σ of each component of A(e_j − e_i) at every step, from the time-varying error covariance (module
-    docstring): P_k = Φ_k P_{k−1} Φ_kᵀ + Σ_k from P_0, per HDV, over the alive AVs of each step.
+    docstring): P_k = Φ_k P_{k−1} Φ_kᵀ + Σ_k from P_0, per HDV, over the alive AVs of each step, on the
+    network of each step as the caller's ``topology_of`` gives it minus the arcs the isolations declared
+    to this forecast cut (:meth:`declare`).
 
     Parameters
     ----------
@@ -246,15 +291,24 @@ class DisagreementForecast:
     truth, Q : sequence of numpy.ndarray
         Per HDV the second moment of the true state x_0 and the process noise: with them a resumed AV's
         stale error is carried (:meth:`_resume`); either way nothing is judged for ``rejoin`` steps after it.
+    floor : numpy.ndarray or None
+        (n, n, N·m) the detector's floor (``ObserverParams.disagreement_sd``): :meth:`sd` is at least it.
 
-    One forecast serves every AV of a run (it depends on the step and the faults only): ``simulate`` shares
-    one, each agent process keeps its own.
+    One forecast serves every AV of a run that knows the same declared isolations (it depends on the step,
+    the faults and those only): ``simulate`` shares them through a :class:`ForecastPool`, each agent process
+    keeps its own.  P's arrays are replaced, never changed in place, so a snapshot or a clone is references.
     """
 
-    def __init__(self, dynamics, A: np.ndarray, n: int, initial, rejoin: int, start: int = 0, truth=None, Q=None):
+    HISTORY = 64  # steps of snapshots kept for :meth:`declare` (a declaration travels one hop per step)
+
+    def __init__(
+        self, dynamics, A: np.ndarray, n: int, initial, rejoin: int, start: int = 0, truth=None, Q=None, floor=None
+    ):
         self.dynamics, self.A, self.n, self.rejoin = dynamics, A, n, int(rejoin)
+        self.floor = None if floor is None else np.asarray(floor, dtype=float)  # (n, n, N·m): σ is at least this
+        self._memo: tuple | None = None  # (k, σ) of the last sd(k), for the other AVs asking at the same step
         self.m = A.shape[1]
-        self.P = [np.array(p, dtype=float) for p in initial]
+        self.P = tuple(np.array(p, dtype=float) for p in initial)
         self.k = int(start)
         self.topology: Topology = NOMINAL
         self.converged = False
@@ -262,57 +316,154 @@ class DisagreementForecast:
         self._sd: np.ndarray | None = None
         self._sd_silent: frozenset = frozenset()
         self._judged: Topology | None = None
-        # the truth's second moment X_k = A X_{k-1} Aᵀ + Q (when given), and per silent AV the step it went
-        # silent at with X of the step before (its last estimate's)
-        self.X = None if truth is None or Q is None else np.array(truth, dtype=float)
+        # the truth's second moment X_k = A X_{k-1} Aᵀ + Q (when given; computed when needed), and per silent
+        # AV the step it went silent at with X of the step before (its last estimate's)
         self.Q = None if Q is None else np.asarray(Q, dtype=float)
+        self._X0 = None if truth is None or Q is None else (self.k, np.array(truth, dtype=float))
+        self._Xk = self._X0
         self._silent_since: dict[str, tuple[int, np.ndarray | None]] = {}
         self._resumed: set[tuple[str, int]] = set()
+        self.cuts: dict[tuple[str, str], int] = {}  # declared isolations: arc (liar, isolator) → first step cut
+        self._history: deque = deque(maxlen=max(self.HISTORY, n + 2))
+        self._ops: dict[int, tuple] = {}  # id(Φ) → (Φ, its sparse form or None)
+        self._ids = tuple(getattr(dynamics, "av_ids", ()))
+        # steps computed ahead on an unchanged network, with their σ computed at once (one array operation for
+        # ``_chunk`` steps): (step, P before it, its topology, P after it, converged, σ)
+        self._ahead: deque = deque()
+        N = A.shape[0]
+        self._chunk = int(np.clip(AHEAD_ELEMENTS // max(1, n * n * N * self.m), 1, 64))
 
+    # ------------------------------------------------------------------ the recursion
     def advance(self, k: int, topology_of) -> None:
         """Carry P to step ``k`` (``topology_of(step)`` → the :data:`Topology` of that step)."""
         while self.k < k:
+            self._history.append(self._snapshot())
             self.k += 1
-            self._step(topology_of(self.k))
+            self._step(self._topology(self.k, topology_of))
 
     def sd(self, k: int, topology_of) -> np.ndarray | None:
         """(n, n, N·m): σ of A(e_j − e_i) for judging step ``k`` (the errors of step k−1); None while waiting
         out a rejoin."""
         self.advance(k - 1, topology_of)
-        nxt = topology_of(k)
+        nxt = self._topology(k, topology_of)
         self._judged = nxt
         if _rejoins(self.topology, nxt):  # a stale estimate arrives at step k: carried in P_{k-1} and waited out
-            if self.X is not None:
+            if self._X0 is not None:
                 self._resume(nxt, k)
+            self._memo = (k, None)
             return None
         if self.k < self.wait_until:
+            self._memo = (k, None)
             return None
         if self._sd is None or self._sd_silent != nxt[0]:  # the AVs that send at step k
-            ids = getattr(self.dynamics, "av_ids", ())
-            quiet = {ids.index(a) for a in nxt[0] if a in ids}
+            quiet = {self._ids.index(a) for a in nxt[0] if a in self._ids}
             alive = np.array([i for i in range(self.n) if i not in quiet], dtype=int)
-            sel = self._sel(alive)
-            self._sd = disagreement_sd(self.A, [P[np.ix_(sel, sel)] for P in self.P], self.n, alive)
+            sd = disagreement_sd(self.A, self._alive_P(alive), self.n, alive)
+            self._sd = sd if self.floor is None else np.maximum(sd, self.floor)
             self._sd_silent = nxt[0]
+        self._memo = (k, self._sd)
         return self._sd
 
     def survives(self, j: int) -> bool:
         """Whether the design survives losing AV j on the network of the step last judged (every HDV
         block's error dynamics stable without it; ``ErrorDynamics.survives``)."""
-        ids = getattr(self.dynamics, "av_ids", ())
         topo = self._judged if self._judged is not None else self.topology
-        return bool(self.dynamics.survives(topo[0] | {ids[j]}, topo[1]))
+        return bool(self.dynamics.survives(topo[0] | {self._ids[j]}, topo[1]))
 
+    # ------------------------------------------------------------------ declared isolations
+    def declare(self, cuts: Mapping[tuple[str, str], int]) -> None:
+        """Arcs (liar, isolator) cut from the given step on, as the isolators declared them in their messages
+        (``estimation/step.py``).  A cut from a step already forecast takes the recursion back to the step
+        before it (a snapshot of the last ``HISTORY`` steps; an older one goes back as far as they reach)."""
+        new = {a: int(s) for a, s in cuts.items() if int(s) < self.cuts.get(a, 1 << 62)}
+        if not new:
+            return
+        self.cuts.update(new)
+        target = min(new.values()) - 1  # the state before the first step with a new cut
+        snap = None
+        while self._history and self._history[-1][0] >= target:
+            snap = self._history.pop()
+            if snap[0] == target:
+                break
+        if snap is not None:
+            self._restore(snap)
+        self._sd, self._judged, self._memo = None, None, None
+
+    def clone(self) -> "DisagreementForecast":
+        """An independent copy (a new set of declared isolations goes on from here)."""
+        c = copy.copy(self)
+        c.cuts = dict(self.cuts)
+        c._history = deque(self._history, maxlen=self._history.maxlen)
+        c._silent_since = dict(self._silent_since)
+        c._resumed = set(self._resumed)
+        c._ahead = deque(self._ahead)
+        return c
+
+    def _topology(self, step: int, topology_of) -> Topology:
+        t = topology_of(step)
+        if not self.cuts:
+            return t
+        silent = t[0]
+        cut = frozenset(a for a, s in self.cuts.items() if s <= step and a[0] not in silent and a[1] not in silent)
+        return t if cut <= t[1] else (t[0], t[1] | cut, t[2])
+
+    def _snapshot(self) -> tuple:
+        return (
+            self.k,
+            self.P,
+            self.topology,
+            self.converged,
+            self.wait_until,
+            dict(self._silent_since) if self._silent_since else None,
+            set(self._resumed) if self._resumed else None,
+        )
+
+    def _restore(self, snap: tuple) -> None:
+        self.k, self.P, self.topology, self.converged, self.wait_until, silent, resumed = snap
+        self._silent_since = dict(silent or {})
+        self._resumed = set(resumed or ())
+
+    # ------------------------------------------------------------------ helpers
     def _sel(self, alive: np.ndarray) -> np.ndarray:
         m = self.m
         return (alive[:, None] * m + np.arange(m)).ravel()
+
+    def _alive_P(self, alive: np.ndarray) -> list[np.ndarray]:
+        if len(alive) == self.n:
+            return list(self.P)
+        ix = np.ix_(self._sel(alive), self._sel(alive))
+        return [P[ix] for P in self.P]
+
+    def _X(self, k: int) -> np.ndarray:
+        """X_k, the truth's second moment at step k."""
+        kx, X = self._Xk if self._Xk[0] <= k else self._X0
+        while kx < k:
+            X = np.einsum("hab,hbc,hdc->had", self.A, X, self.A) + self.Q
+            kx += 1
+        self._Xk = (kx, X)
+        return X
+
+    def _propagate(self, Phi: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Φ P Φᵀ for a symmetric P; a large sparse Φ (each AV mixes only its in-neighbours) as a sparse product."""
+        hit = self._ops.get(id(Phi))
+        if hit is None or hit[0] is not Phi:
+            op = None
+            if Phi.shape[0] >= SPARSE_MIN and np.count_nonzero(Phi) < SPARSE_DENSITY * Phi.size:
+                op = scipy.sparse.csr_matrix(Phi)
+            if len(self._ops) >= 256:
+                self._ops.clear()
+            hit = self._ops[id(Phi)] = (Phi, op)
+        op = hit[1]
+        if op is None:
+            return Phi @ P @ Phi.T
+        return np.asarray(op @ np.asarray(op @ P).T)  # Φ (Φ P)ᵀ = Φ P Φᵀ (P symmetric)
 
     def _resume(self, topology: Topology, k: int) -> None:
         """AVs silent before step ``k`` and back at it with their stale estimate x̂_{r,k0-1} (silent from step
         k0): its error at step k−1 is its error of step k0−1 plus the HDVs' displacement D = x_{k-1} −
         x_{k0-1} = (A^d − I) x_{k0-1} + Σ_s A^s w, d = k − k0, whose second moment (A^d − I) X (A^d − I)ᵀ +
         Σ_s A^s Q A^sᵀ is added to its block of P_{k-1}; its cross terms with the others (stale) are zeroed."""
-        ids = getattr(self.dynamics, "av_ids", ())
+        ids = self._ids
         m = self.m
         for r in self.topology[0] - topology[0] - topology[2]:
             if (r, k) in self._resumed or r not in ids:
@@ -322,7 +473,9 @@ class DisagreementForecast:
             d = k - k0
             i = ids.index(r)
             sl = slice(i * m, (i + 1) * m)
+            newP = []
             for h, P in enumerate(self.P):
+                P = P.copy()
                 A = self.A[h]
                 Ad, noise = np.eye(m), np.zeros((m, m))
                 for _ in range(d):
@@ -334,34 +487,121 @@ class DisagreementForecast:
                 P[sl, :] = 0.0
                 P[:, sl] = 0.0
                 P[sl, sl] = stale
+                newP.append(P)
+            self.P = tuple(newP)
             self.converged, self._sd = False, None
 
     def _step(self, topology: Topology) -> None:
-        if self.X is not None:
+        if self._X0 is not None:
             if _rejoins(self.topology, topology):
                 self._resume(topology, self.k)
             for r in topology[0] - self.topology[0]:
-                self._silent_since[r] = (self.k, self.X.copy())  # X_{k-1}: its last estimate's step
-            self.X = np.einsum("hab,hbc,hdc->had", self.A, self.X, self.A) + self.Q
-        if topology != self.topology:
+                self._silent_since[r] = (self.k, self._X(self.k - 1))  # X_{k-1}: its last estimate's step
+        same = topology == self.topology
+        if not same:
             if _rejoins(self.topology, topology):  # a stale error is waited out (module docstring)
                 self.wait_until = self.k + self.rejoin
             self.topology, self.converged, self._sd = topology, False, None
         if self.converged:
             return
-        dyn = self.dynamics.of(*topology)
+        ahead = self._ahead
+        if ahead and not (ahead[0][0] == self.k and ahead[0][1] is self.P and ahead[0][2] == topology):
+            ahead.clear()
+        if not ahead and same and not topology[0]:  # the network of the step before, everyone alive
+            self._fill_ahead(topology)
+        if ahead:
+            _, _, _, self.P, self.converged, self._sd = ahead.popleft()
+            self._sd_silent = frozenset()
+            return
         change = 0.0
-        for h, (alive, Phi, S) in enumerate(dyn):
-            sel = self._sel(alive)
-            Pa = self.P[h][np.ix_(sel, sel)]
-            Pn = Phi @ Pa @ Phi.T + S
+        newP = []
+        for h, (alive, Phi, S) in enumerate(self.dynamics.of(*topology)):
+            P = self.P[h]
+            full = len(alive) == self.n
+            if full:
+                Pa = P
+            else:
+                sel = self._sel(alive)
+                ix = np.ix_(sel, sel)
+                Pa = P[ix]
+            Pn = self._propagate(Phi, Pa) + S
             Pn = 0.5 * (Pn + Pn.T)
-            scale = float(np.max(np.abs(Pn))) if Pn.size else 0.0
-            if scale > 0:
-                change = max(change, float(np.max(np.abs(Pn - Pa))) / scale)
-            self.P[h][np.ix_(sel, sel)] = Pn
+            if Pn.size:
+                scale = float(np.max(np.abs(Pn)))
+                if scale > 0:
+                    change = max(change, float(np.max(np.abs(Pn - Pa))) / scale)
+            if not full:
+                Pn, Pa = P.copy(), Pn
+                Pn[ix] = Pa
+            newP.append(Pn)
+        self.P = tuple(newP)
         self._sd = None
         self.converged = change < CONVERGED_TOL
+
+    def _fill_ahead(self, topology: Topology) -> None:
+        """The next ``_chunk`` steps on ``topology`` (from step ``k``), until converged, and their σ at once."""
+        dyn = self.dynamics.of(*topology)
+        P, entries = self.P, []
+        last = self._chunk - 1
+        for c in range(self._chunk):
+            change, newP = 0.0, []
+            for h, (_, Phi, S) in enumerate(dyn):
+                Pn = self._propagate(Phi, P[h]) + S
+                Pn = 0.5 * (Pn + Pn.T)
+                if c == last and Pn.size:  # convergence is checked once per chunk (a chunk more costs nothing else)
+                    scale = float(np.max(np.abs(Pn)))
+                    if scale > 0:
+                        change = max(change, float(np.max(np.abs(Pn - P[h]))) / scale)
+                newP.append(Pn)
+            newP = tuple(newP)
+            entries.append([self.k + c, P, topology, newP, c == last and change < CONVERGED_TOL, None])
+            P = newP
+        n, N, m = self.n, self.A.shape[0], self.m
+        out = np.zeros((len(entries), n, n, N * m))
+        for h in range(N):
+            stack = np.stack([e[3][h] for e in entries])
+            if np.all(np.isfinite(stack)):
+                out[..., h * m : (h + 1) * m] = pair_sd(self.A[h], stack, n)
+            else:
+                out[..., h * m : (h + 1) * m] = np.inf
+        out[:, np.arange(n), np.arange(n)] = 0.0
+        if self.floor is not None:
+            np.maximum(out, self.floor, out=out)
+        for e, sd in zip(entries, out):
+            e[5] = sd
+            self._ahead.append(tuple(e))
+
+
+_NO_CUTS: frozenset = frozenset()
+
+
+class ForecastPool:
+    """The forecasts of one in-process run, one per set of declared isolations some AV knows (``simulate``:
+    an AV's forecast is the network as the messages it heard declare it; AVs that know the same share one,
+    so an honest run keeps exactly one).  A new set starts as a clone of the largest known subset of it."""
+
+    def __init__(self, make):
+        self._make = make  # () → a DisagreementForecast from step 0
+        self._by: dict[frozenset, list] = {}  # set of cuts → [forecast, the last step it was asked for]
+        self._swept = -1
+
+    def get(self, cuts: Mapping[tuple[str, str], int], k: int) -> DisagreementForecast:
+        key = frozenset(cuts.items()) if cuts else _NO_CUTS
+        hit = self._by.get(key)
+        if hit is None:
+            base = max((b for b in self._by if b <= key), key=len, default=None)
+            f = self._make() if base is None else self._by[base][0].clone()
+            f.declare(cuts)
+            hit = self._by[key] = [f, k]
+        hit[1] = k
+        if len(self._by) > 1 and k != self._swept:
+            self._swept = k  # knowledge only grows: a set nobody asked for since the step before is gone
+            for b in [b for b, (_, used) in self._by.items() if used < k - 1]:
+                del self._by[b]
+        return hit[0]
+
+    def __len__(self) -> int:
+        return len(self._by)
 
 
 def forecast_of(params, start: int = 0) -> DisagreementForecast | None:
@@ -377,4 +617,5 @@ def forecast_of(params, start: int = 0) -> DisagreementForecast | None:
         start,
         truth=params.truth_moment,
         Q=params.process_noise,
+        floor=params.disagreement_sd,
     )

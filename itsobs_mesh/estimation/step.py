@@ -17,7 +17,7 @@ Inputs of step k of AV i, all explicit (no globals, no clock, no I/O):
 AV indices are those of ``ObserverParams.av_ids``.  The weights are renormalised over who was heard
 (``observer.StepPlans``).  With ``gate=True`` the neighbours' estimates first pass AV i's
 :class:`~itsobs_mesh.estimation.gate.NeighbourGate` (not when ``own`` is None: a restarting AV has no
-yardstick).  Before the gate, with ``isolate=True`` (opt-in), AV i's
+yardstick).  Before the gate, with ``isolate=True`` (the default), AV i's
 :class:`~itsobs_mesh.estimation.liars.LiarDetector` judges each heard estimate against its own,
 propagated by the model, with the threshold the error covariance forecast of that step gives
 (:meth:`AvStep.at_step` hands it the step and its network); a neighbour it isolates is, from that step
@@ -46,7 +46,7 @@ from typing import Mapping
 import numpy as np
 
 from itsobs_mesh.estimation.gate import NeighbourGate
-from itsobs_mesh.estimation.liars import DisagreementForecast, LiarDetector, forecast_of
+from itsobs_mesh.estimation.liars import DisagreementForecast, ForecastPool, LiarDetector, forecast_of
 from itsobs_mesh.estimation.observer import Measurement, ObserverParams, StepPlans
 
 
@@ -61,6 +61,9 @@ class _GateState:
     last_suspected: tuple[int, ...] = ()
     forecast: DisagreementForecast | None = None
     forecast_row: object = True  # the forecast σ of this AV's row for the coming step (LiarDetector.judge)
+    k: int = 0  # the step of the last at_step
+    cuts: dict = field(default_factory=dict)  # the isolations this AV knows: arc (liar, isolator) → first step
+    first_cut: dict = field(default_factory=dict)  # isolator → the step of its (one) verdict, as declared
 
 
 @dataclass(frozen=True)
@@ -79,9 +82,10 @@ class AvStep:
         Isolate neighbours whose estimates disagree with AV i's beyond what the design predicts
         (``LiarDetector``; on by default, never on without ``params.disagreement_sd``: ``Design.params``
         with ``liars=True`` computes it).
-    forecast : DisagreementForecast or None
-        The run's error covariance forecast, shared by every AV of an in-process run; None: this AvStep
-        makes its own (an agent process) at its first :meth:`at_step`.
+    forecast : ForecastPool, DisagreementForecast or None
+        The run's error covariance forecasts, shared by the AVs of an in-process run that know the same
+        declared isolations (a pool); None: this AvStep makes its own (an agent process) at its first
+        :meth:`at_step`.
 
     Attributes
     ----------
@@ -101,14 +105,16 @@ class AvStep:
     params: ObserverParams = field(repr=False)
     i: int
     gate: bool = True
-    isolate: bool = False
-    forecast: DisagreementForecast | None = field(default=None, repr=False, compare=False)
+    isolate: bool = True
+    forecast: ForecastPool | DisagreementForecast | None = field(default=None, repr=False, compare=False)
     _plans: StepPlans = field(init=False, repr=False, compare=False)
     _state: _GateState = field(init=False, repr=False, compare=False)
+    _index: dict = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_plans", StepPlans(self.params, self.i))
         object.__setattr__(self, "_state", _GateState())
+        object.__setattr__(self, "_index", {a: i for i, a in enumerate(self.params.av_ids)})
         self.restart()
 
     def restart(self) -> None:
@@ -123,19 +129,58 @@ class AvStep:
             else None
         )
         self._state.last_isolated = self._state.last_suspected = ()
-        self._state.forecast = self.forecast
+        self._state.forecast = None if isinstance(self.forecast, ForecastPool) else self.forecast
         self._state.forecast_row = True
+        self._state.cuts, self._state.first_cut = {}, {}
 
-    def at_step(self, k: int, topology_of) -> None:
-        """The step about to be taken and the network of every step so far (``topology_of(step)`` →
-        ``liars.Topology``): the detector's threshold of step k is the forecast's (``liars.py``)."""
+    def at_step(self, k: int, topology_of, declared: Mapping[int, tuple] | None = None) -> None:
+        """The step about to be taken, the network of every step so far (``topology_of(step)`` →
+        ``liars.Topology``) and the isolations the messages of this step declare (``declared``: {j: the
+        ``declared()`` of the message AV j sent at this step} of the neighbours heard): the detector's
+        threshold of step k is the forecast's (``liars.py``) on the network as those declarations cut it.
+        A declaration changes nothing but the forecast: it never isolates or drops anyone."""
         st, p = self._state, self.params
+        st.k = k
         if st.liars is None or p.error_dynamics is None or p.initial_cov is None:
             return
-        if st.forecast is None:  # a process of its own: a forecast of its own, from the step it starts at
-            st.forecast = forecast_of(p, max(k - 1, 0))
+        if declared:
+            self._learn(declared)
+        if isinstance(self.forecast, ForecastPool):
+            st.forecast = self.forecast.get(st.cuts, k)
+        else:
+            if st.forecast is None:  # a process of its own: a forecast of its own, from the step it starts at
+                st.forecast = forecast_of(p, max(k - 1, 0))
+            if st.cuts:
+                st.forecast.declare(st.cuts)
         sd = st.forecast.sd(k, topology_of)
         st.forecast_row = None if sd is None else sd[self.i]
+
+    def declared(self) -> tuple[tuple[str, str, int], ...]:
+        """The isolations this AV's next message declares: (liar, isolator, first step cut) of its own
+        verdicts and of those its neighbours declared to it (``codec.AvMessage.cuts``)."""
+        return tuple(sorted((a, b, s) for (a, b), s in self._state.cuts.items()))
+
+    def _learn(self, declared: Mapping[int, tuple]) -> None:
+        """Take in the isolations neighbours declare (not those of a neighbour this AV isolated): an arc of the
+        scenario's network, from a step before the current one; per isolator only the cuts of its earliest
+        declared step (an honest detector gives its verdicts at one step, then stops judging)."""
+        st, p = self._state, self.params
+        index = self._index
+        mine = st.liars.isolated() if st.liars is not None else ()
+        for j, cuts in declared.items():
+            if j in mine or not cuts:
+                continue
+            for a, b, s in cuts:
+                ia, ib = index.get(a), index.get(b)
+                if ia is None or ib is None or ia == ib or not p.hears[ib, ia] or not 0 < s < st.k:
+                    continue
+                first = st.first_cut.get(b)
+                if first is not None and s > first:
+                    continue
+                if first is not None and s < first:  # an earlier verdict of b: its later claims go
+                    st.cuts = {arc: t for arc, t in st.cuts.items() if arc[1] != b}
+                st.first_cut[b] = s
+                st.cuts[(a, b)] = s
 
     @property
     def last_flagged(self) -> tuple[int, ...]:
@@ -195,6 +240,11 @@ class AvStep:
             if own is not None:
                 survives = None if st.forecast is None or st.forecast_row is True else st.forecast.survives
                 st.last_isolated, st.last_suspected = st.liars.judge(own, heard, st.forecast_row, survives)
+                if st.last_isolated:  # declared in this AV's messages from the next step on (at_step)
+                    me = self.params.av_ids[self.i]
+                    for j in st.last_isolated:
+                        st.cuts[(self.params.av_ids[j], me)] = st.k
+                    st.first_cut[me] = st.k
             out = st.liars.isolated()
             if out:  # an isolated neighbour is not heard: neither its estimate nor its reading
                 heard = {j: x for j, x in heard.items() if j not in out}

@@ -14,7 +14,7 @@ import numpy as np
 
 from itsobs_mesh.analysis.alarms import Alarm, AlarmTracker
 from itsobs_mesh.design import Design, default_design
-from itsobs_mesh.estimation.liars import NOMINAL, forecast_of, step_topology
+from itsobs_mesh.estimation.liars import NOMINAL, DisagreementForecast, ForecastPool, forecast_of, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
 from itsobs_mesh.faults import FaultState, topology_changes
@@ -109,13 +109,14 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     *,
     gate: bool = True,
-    isolate: bool = False,
+    isolate: bool = True,
     tamper: Callable[[int, int, np.ndarray], np.ndarray] | None = None,
 ) -> SimulationResult:
     """Run the scenario in-process: the world, every AV's observer step, the scheduled faults.
 
     ``gate``: each AV's neighbour gate (gate.py; on, as in the runtime).  ``isolate``: each AV's liar
-    detector (liars.py; opt-in, as in the runtime; docs/decisions/liars.md).  ``tamper(k, j, x̂)``: for
+    detector (liars.py; on by default, as in the runtime; docs/decisions/liars.md); an AV's isolations
+    reach its neighbours' forecasts with its next message, as in the runtime (``AvStep.declared``).  ``tamper(k, j, x̂)``: for
     experiments with a compromised vehicle, what AV j's neighbours receive at step k instead of its
     estimate x̂ of step k−1 (its own estimate is not changed).
     """
@@ -136,9 +137,10 @@ def simulate(
     deadline_ms = scenario.dt * 1000.0
 
     est: dict[int, np.ndarray] = {i: initial_estimate(scenario) for i in range(n)}
-    # the liar detectors' error covariance forecast: one for the run, it depends on the faults only
-    forecast = forecast_of(params) if isolate else None
+    # the liar detectors' error covariance forecasts: one per set of declared isolations an AV knows
+    forecast = ForecastPool(lambda: forecast_of(params)) if isolate and forecast_of(params) is not None else None
     avs = [AvStep(params, i, gate, isolate, forecast) for i in range(n)]
+    keep = DisagreementForecast.HISTORY + 2  # steps of topologies a declaration may take a forecast back over
     topologies: dict[int, tuple] = {}  # the network of each step, as the forecast reads it (liars.step_topology)
     isolations: list[tuple[int, str, str]] = []
     suspicions: list[tuple[int, str, str]] = []  # crossed the threshold, not isolable (liars.py)
@@ -183,7 +185,9 @@ def simulate(
                 quiet, blocked, back = step_topology(state, silent, base.arcs, k, seed, deadline_ms, back)
                 blocked |= {a for a in base.arcs if a[0] in waiting and a[1] not in silent}
                 topologies[k] = (quiet, blocked, back)
-            topologies.pop(k - 2, None)
+            topologies.pop(k - keep, None)
+        # what each AV's message of this step declares (its isolations after its step k−1: docs/design.md §10)
+        sent = {j: d for j in range(n) if (d := avs[j].declared())} if forecast is not None else {}
         new: dict[int, np.ndarray] = {}
         for i in range(n):
             me = av_ids[i]
@@ -199,7 +203,7 @@ def simulate(
                 heard[j] = est[j] if tamper is None else tamper(k, j, est[j])
                 if av_ids[j] in readings:
                     meas[j] = readings[av_ids[j]]
-            avs[i].at_step(k, topologies.__getitem__)
+            avs[i].at_step(k, topologies.__getitem__, {j: sent[j] for j in heard if j in sent} if sent else None)
             post = avs[i].step(est.get(i), heard, meas)
             isolations.extend((k, me, av_ids[j]) for j in avs[i].last_isolated)
             suspicions.extend((k, me, av_ids[j]) for j in avs[i].last_suspected)
