@@ -89,6 +89,7 @@ def _plan_json(spec: CampaignSpec, runs: list[RunSpec], groups: list[Group], eng
         "scenarios": {s.name: str(Path(s.source).resolve()) for s in spec.scenarios},
         "steps": {s.name: s.steps for s in spec.scenarios},
         "engine": engine,
+        "liar_detector": "off",  # campaigns run without it on every engine (README "Campaigns")
         "groups": [[g.twin.run, *(r.run for r in g.runs)] for g in groups],
         "runs": [r.to_json() for r in runs],
     }

@@ -66,7 +66,8 @@ def simulate_run(scenario: Scenario, design: Any, run: RunSpec, steps: int) -> R
     """The in-process engine: ``simulate`` of the run's scenario, schedule and seed."""
     from itsobs_mesh.sim.simulate import simulate
 
-    r = simulate(with_faults(scenario, run.faults), design, steps=steps, seed=run.seed)
+    # campaigns run without the liar detector, as the batched engine does (README "Campaigns")
+    r = simulate(with_faults(scenario, run.faults), design, steps=steps, seed=run.seed, isolate=False)
     return RunData(r.hdv_error, r.mse, [a.to_json() for a in r.alarms])
 
 

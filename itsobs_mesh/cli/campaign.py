@@ -96,6 +96,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         print_json(summary)
     else:
         print(f"campaign {spec.name}: {summary['runs']} runs → {out}/results.parquet, {out}/summary.json")
+        print("(campaign runs have no liar detector: simulate/run --no-isolate)")
         print(summary_table(summary))
         failed = summary["failed_invariants"]
         if failed:

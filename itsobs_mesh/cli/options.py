@@ -27,18 +27,20 @@ def add_json(p: argparse.ArgumentParser, what: str = "print one JSON object inst
 
 
 def add_isolate(p: argparse.ArgumentParser) -> None:
-    """``--isolate``: every AV runs its liar detector (estimation/liars.py); off by default
-    (``--no-isolate``, the default, is accepted)."""
+    """``--no-isolate``: no liar detector (estimation/liars.py), which every AV runs by default; ``--isolate``
+    (the default) is accepted.  Moving traffic has no detector: it ignores both."""
     g = p.add_mutually_exclusive_group()
     g.add_argument(
-        "--isolate",
+        "--no-isolate",
         dest="isolate",
-        action="store_true",
-        help="every AV runs its liar detector (estimation/liars.py): a neighbour whose estimate contradicts "
-        "the AV's forecast is isolated and named (exit 5/6); costs about 2x the CPU of a run",
+        action="store_false",
+        help="no liar detector; by default every AV runs it (estimation/liars.py): a neighbour whose estimate "
+        "contradicts the AV's forecast is isolated and named (exit 5/6); moving traffic has none",
     )
-    g.add_argument("--no-isolate", dest="isolate", action="store_false", help="the default: no liar detector")
-    p.set_defaults(isolate=False)
+    g.add_argument(
+        "--isolate", dest="isolate", action="store_true", help="the default: every AV runs its liar detector"
+    )
+    p.set_defaults(isolate=True)
 
 
 def add_steps_seed(p: argparse.ArgumentParser) -> None:
@@ -106,8 +108,6 @@ def moving_traffic_run(scenario: Scenario, args) -> Scenario:
     must be importable (checked before any process starts)."""
     if getattr(args, "design", None):
         raise CliError(f'{scenario.source}: --design is not supported on a [traffic] kind = "sumo" scenario')
-    if getattr(args, "isolate", False):
-        raise CliError(f'{scenario.source}: --isolate is not supported on a [traffic] kind = "sumo" scenario')
     from itsobs_mesh.traffic.sumo import import_libsumo
 
     import_libsumo(scenario)

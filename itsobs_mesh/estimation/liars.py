@@ -79,7 +79,6 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
-import scipy.sparse
 
 ROUNDING_TOL = 1e-6  # |δ_c| within this × (1 + |A x̂_i|_c) beyond G σ_c is rounding (σ_c ≈ 0: a state the design fixes)
 LIAR_SIGMAS = 10.0  # G: P(|δ_c| > 10 σ_c) = 1.5e-23 per component of a Gaussian δ (module docstring)
@@ -449,6 +448,8 @@ class DisagreementForecast:
         if hit is None or hit[0] is not Phi:
             op = None
             if Phi.shape[0] >= SPARSE_MIN and np.count_nonzero(Phi) < SPARSE_DENSITY * Phi.size:
+                import scipy.sparse  # (only then: an agent's import stays free of scipy)
+
                 op = scipy.sparse.csr_matrix(Phi)
             if len(self._ops) >= 256:
                 self._ops.clear()

@@ -153,6 +153,8 @@ class AvStep:
             if st.cuts:
                 st.forecast.declare(st.cuts)
         sd = st.forecast.sd(k, topology_of)
+        if sd is not None and p.av_ids[self.i] in topology_of(k)[0]:
+            sd = None  # silent by the fault timeline (a paused agent finishing its step late): nothing is judged
         st.forecast_row = None if sd is None else sd[self.i]
 
     def declared(self) -> tuple[tuple[str, str, int], ...]:

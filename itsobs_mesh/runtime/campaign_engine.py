@@ -38,7 +38,7 @@ def runtime_group_data(group: Group, options: dict) -> tuple[dict[str, RunData],
         path.write_text(scenario_to_toml(s))
         save_design(group.design, workdir / f"{run.run}.npz", s)
         rrd = workdir / f"{run.run}.rrd"
-        sim = simulate(s, group.design, steps=group.steps, seed=run.seed)
+        sim = simulate(s, group.design, steps=group.steps, seed=run.seed, isolate=False)  # (campaigns: no detector)
         sim_alarms = [a.to_json() for a in sim.alarms]
 
         def fail(check: str, detail: str, run=run) -> None:
@@ -50,6 +50,7 @@ def runtime_group_data(group: Group, options: dict) -> tuple[dict[str, RunData],
                 design=group.design,
                 steps=group.steps,
                 seed=run.seed,
+                isolate=False,
                 extra=[launcher_extra(rrd)],
                 join_timeout=float(options.get("join_timeout", 60.0)),
                 run_timeout=float(options.get("run_timeout", 60.0 + group.steps * 0.05)),

@@ -34,8 +34,10 @@ from itsobs_mesh.estimation.observer import Measurement
 
 # 2: a sensor reading names the AVs the world went on without at the step before; 3: an AV message says
 # when it carries no estimate of the step before (``AvMessage.fresh``); 4: a sensor reading of a
-# moving-traffic run carries a :class:`TrafficTick`
-SCHEMA_VERSION = 4
+# moving-traffic run carries a :class:`TrafficTick`; 5: an AV message declares the isolations its sender
+# knows (``AvMessage.cuts``)
+SCHEMA_VERSION = 5
+MAX_CUTS = 4096  # declared isolations per AV message at most (a network of this many arcs)
 MAX_PAYLOAD = 8 * 1024 * 1024  # bytes; a bigger payload is rejected before unpacking
 _F8 = np.dtype("<f8")
 _DTYPES = {"<f8": _F8}
@@ -61,6 +63,9 @@ class AvMessage:
     sent_at : the sender's wall clock, for latency statistics only.
     fresh : the sender had no estimate of step k-1 (restarted, joined late, cut off long): receivers use
         none of it.
+    cuts : the isolations the sender knows when it sends (its own liar detector's and those its
+        neighbours declared to it): (liar, isolator, first step the isolator did not use the liar).
+        Receivers use them only in their detector's forecast, never to drop anyone (docs/design.md §10).
     """
 
     step: int
@@ -71,6 +76,7 @@ class AvMessage:
     # the sender had no estimate of step-1 (it restarts from its neighbours' estimates: restarted, joined a
     # running run, or cut off for long): ``estimate`` is its x̂_{step|step}, and receivers use none of it
     fresh: bool = False
+    cuts: tuple[tuple[str, str, int], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -380,11 +386,12 @@ def encode_av_message(m: AvMessage) -> bytes:
             "m": _pack_measurement(m.measurement),
             "at": float(m.sent_at),
             "f": bool(m.fresh),
+            "c": [[a, b, int(k)] for a, b, k in m.cuts],
         },
     )
 
 
-_AV_FIELDS = frozenset({"k", "s", "x", "m", "at", "f"})
+_AV_FIELDS = frozenset({"k", "s", "x", "m", "at", "f", "c"})
 
 
 def decode_av_message(
@@ -410,7 +417,29 @@ def decode_av_message(
     fresh = o["f"]
     if type(fresh) is not bool:
         raise CodecError(f"f: expected true or false, got {fresh!r}")
-    return AvMessage(step, who, x, meas, _float(o, "at"), fresh)
+    return AvMessage(step, who, x, meas, _float(o, "at"), fresh, _cuts(o["c"]))
+
+
+def _cuts(obj: Any) -> tuple[tuple[str, str, int], ...]:
+    """An AV message's declared isolations: a list (at most ``MAX_CUTS``) of [liar, isolator, step ≥ 1]."""
+    if type(obj) is not list or len(obj) > MAX_CUTS:
+        raise CodecError(f"c: expected a list of at most {MAX_CUTS} [liar, isolator, step], got {type(obj).__name__}")
+    out = []
+    for e in obj:
+        if (
+            type(e) is not list
+            or len(e) != 3
+            or not isinstance(e[0], str)
+            or not isinstance(e[1], str)
+            or not e[0]
+            or not e[1]
+            or isinstance(e[2], bool)
+            or not isinstance(e[2], int)
+            or e[2] < 1
+        ):
+            raise CodecError(f"c: expected [liar, isolator, step >= 1], got {e!r}")
+        out.append((e[0], e[1], e[2]))
+    return tuple(out)
 
 
 def _av_prefix() -> bytes:

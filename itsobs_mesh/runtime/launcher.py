@@ -271,7 +271,7 @@ def run_scenario(
     topology: str = "router",
     on_started: Callable[[dict], None] | None = None,
     world_args: Sequence[str] = (),
-    isolate: bool = False,
+    isolate: bool = True,
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
 
@@ -285,7 +285,8 @@ def run_scenario(
     has ``run_id``, ``endpoints`` (the launcher's first; agents started by hand connect to it),
     ``workdir`` and, for ``on_ready``, the children's ``pids``.  ``world_args`` are appended to the world's
     command line (experiments: e.g. ``--catch-up-gap``, ``--deadline-fraction``).  ``isolate``: every
-    agent runs its liar detector (``estimation/liars.py``), as ``simulate`` (opt-in: ``--isolate``).
+    agent runs its liar detector (``estimation/liars.py``), as ``simulate`` (on by default; ``--no-isolate``;
+    moving traffic has none and ignores it).
     """
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -333,7 +334,7 @@ class _RunSpec:
     keep_logs: bool
     topology: str
     world_args: tuple[str, ...]
-    isolate: bool = False  # every agent runs its liar detector (estimation/liars.py)
+    isolate: bool = True  # every agent runs its liar detector (estimation/liars.py; moving traffic ignores it)
 
 
 class _Run:
@@ -352,9 +353,9 @@ class _Run:
         self.on_ready = on_ready
         self.scn = load_scenario(spec.scenario)
         self.traffic = self.scn.traffic.kind == "sumo"
-        if self.traffic and (spec.design is not None or spec.isolate):
+        if self.traffic and spec.design is not None:  # (the liar detector does not apply: isolate is ignored)
             raise ValueError(
-                f"{spec.scenario}: traffic.kind: a moving-traffic run takes neither --design nor --isolate "
+                f"{spec.scenario}: traffic.kind: a moving-traffic run takes no --design "
                 "(its observer is the CI-diffusion filter, docs/design.md §9)"
             )
         self.steps = self.scn.steps if spec.steps is None else spec.steps
@@ -925,7 +926,7 @@ class RunOptions:
     record: str | None = None  # a Rerun file written by a recorder process
     join_timeout: float = 60.0
     quiet_zenoh: bool = False  # Zenoh logs to stdout: keep a JSON report there parseable
-    isolate: bool = False  # every agent runs its liar detector (estimation/liars.py)
+    isolate: bool = True  # every agent runs its liar detector (estimation/liars.py; moving traffic ignores it)
 
 
 def launch(

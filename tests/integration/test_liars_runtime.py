@@ -1,5 +1,7 @@
 """A real run (loopback, bounded): a hand-started lying agent is isolated exactly as in simulate and the
-run's result names it; a realtime run whose world cannot hold its clock exits 4 and says so."""
+run's result names it (the isolations its neighbours declare reach the other AVs' forecasts in their
+messages, as in simulate); an honest run with the default detector through a kill and a pause names
+nobody; a realtime run whose world cannot hold its clock exits 4 and says so."""
 
 from __future__ import annotations
 
@@ -87,3 +89,30 @@ def test_a_realtime_run_whose_world_cannot_hold_its_clock_exits_4_and_names_the_
     s = json.loads(p.stdout)
     assert s["overloaded"] is True and s["world_overruns"] > 0.05 * s["steps"] and s["world_overrun_spans"]
     assert "OVERLOADED: the world was late" in p.stderr
+
+
+def test_a_lockstep_run_with_the_default_detector_and_a_kill_and_a_pause_names_nobody(tmp_path):
+    """The detector is on by default: an honest lockstep ``run`` of paper-fig1 through a pause/resume of a
+    and a kill of b gives no verdict and exits 0, and its estimates are simulate's (detector on too)."""
+    faults = (
+        '\n[[fault]]\nat = 12\nkind = "pause"\nav = "a"\n'
+        '\n[[fault]]\nat = 20\nkind = "resume"\nav = "a"\n'
+        '\n[[fault]]\nat = 30\nkind = "kill"\nav = "b"\n'
+    )
+    scn_file = tmp_path / "fig1-kill-pause.toml"
+    scn_file.write_text(FIG1.read_text() + faults)
+    steps = 45
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run(
+        [sys.executable, "-m", "itsobs_mesh", "run", str(scn_file), "--steps", str(steps), "--json"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    s = json.loads(p.stdout)
+    assert s["isolated"] == [] and s["suspected"] == [] and s["liars"] == [] and s["liar_records"] == []
+    assert "LIAR" not in p.stderr and "LIAR" not in p.stdout
+    sim = simulate(load_scenario(scn_file), steps=steps).summary()
+    assert sim["isolated"] == [] and sim["suspected"] == [] and sim["liars"] == []

@@ -280,9 +280,10 @@ def test_run_json_and_text_on_traffic_realtime(tmp_path):
     assert "(SUMO): 20 lockstep steps" in text.stdout and "trackable" in text.stdout and "RMSE" in text.stdout
 
 
-def test_run_refuses_design_and_isolate_on_traffic(tmp_path):
+def test_run_refuses_design_on_traffic(tmp_path):
+    """(``--isolate`` is the default now, a no-op alias that moving traffic ignores: no longer refused.)"""
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
-    for flag in (["--isolate"], ["--design", str(tmp_path / "d.json")]):
+    for flag in (["--design", str(tmp_path / "d.json")],):
         out = subprocess.run(
             [sys.executable, "-m", "itsobs_mesh", "run", str(MERGE), *flag],
             capture_output=True,

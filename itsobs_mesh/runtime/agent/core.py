@@ -211,6 +211,7 @@ class _Heard:
     gone: int = 0
     fresh: int = 0
     undelivered: int = 0
+    cuts: dict[int, tuple] = field(default_factory=dict)  # the isolations the used messages declare (liars.py)
 
 
 class AgentCore:
@@ -277,7 +278,7 @@ class AgentCore:
         self.in_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[self.i, j])
         self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
         self.dim = params.dim
-        self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", False))
+        self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", True))
         self._arcs = tuple(  # every arc of the scenario's network (sender, receiver), for _topology
             (self.ids[j], self.ids[i])
             for i in range(params.n)
@@ -538,7 +539,8 @@ class AgentCore:
         r, step = st.reading, st.reading.step
         self.counters.wait_nbrs_s += max(0.0, now - st.t_wait)
         used = self._sort_heard(st)
-        self.avstep.at_step(step, self._topology)  # the liar detector's threshold of this step (liars.py)
+        # the liar detector's threshold of this step, on the network the messages' declared isolations cut (liars.py)
+        self.avstep.at_step(step, self._topology, used.cuts)
         post = self.avstep.step(None if st.fresh else self.est, used.estimates, used.readings)
         for jj in self.avstep.last_suspected:
             self.suspicions.append((step, self.ids[jj]))
@@ -603,6 +605,8 @@ class AgentCore:
                 used.estimates[jj] = m.estimate
                 if m.measurement is not None:
                     used.readings[jj] = m.measurement
+                if m.cuts:
+                    used.cuts[jj] = m.cuts
                 used.heard.append(j)
         return used
 
@@ -651,7 +655,7 @@ class AgentCore:
         tamper = self.config.tamper
         if tamper is not None and r.step >= tamper[0]:
             x = x + tamper[1]
-        return codec.AvMessage(r.step, self.me, x, r.measurement, 0.0, fresh)
+        return codec.AvMessage(r.step, self.me, x, r.measurement, 0.0, fresh, self.avstep.declared())
 
     def _behind_until(self) -> int:
         """While this AV may be left behind the world, so that a neighbour's message of a step far ahead may

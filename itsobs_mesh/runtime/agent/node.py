@@ -48,7 +48,9 @@ def _encoded(m: codec.AvMessage | codec.BeliefMessage) -> bytes:
     """The message stamped with this host's wall clock (for latency statistics only), encoded."""
     if type(m) is codec.BeliefMessage:
         return codec.encode_belief_message(dataclasses.replace(m, sent_at=time.time()))
-    return codec.encode_av_message(codec.AvMessage(m.step, m.sender, m.estimate, m.measurement, time.time(), m.fresh))
+    return codec.encode_av_message(
+        codec.AvMessage(m.step, m.sender, m.estimate, m.measurement, time.time(), m.fresh, m.cuts)
+    )
 
 
 class AgentNode:

@@ -51,7 +51,7 @@ class AgentSetup:
     params: ObserverParams = field(repr=False)
     sensors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
     initial: np.ndarray | None = field(default=None, repr=False)  # x̂_{0|0}: sim/world.py initial_estimate
-    isolate: bool = False  # run the liar detector (estimation/liars.py; opt-in, as in simulate)
+    isolate: bool = True  # run the liar detector (estimation/liars.py; on by default, as in simulate)
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario", params: ObserverParams) -> "AgentSetup":
@@ -113,7 +113,7 @@ class AgentOptions:
     tamper : tuple[int, float] | None
         Experiments: (from step, offset) — publish estimate + offset, a compromised vehicle.
     isolate : bool
-        Run the liar detector (``--isolate``; off by default; a launcher-started agent takes its setup's).
+        Run the liar detector (on by default; ``--no-isolate``; a launcher-started agent takes its setup's).
     """
 
     av_id: str
@@ -130,7 +130,7 @@ class AgentOptions:
     join_timeout: float = 120.0
     world_timeout: float = WORLD_TIMEOUT_S
     tamper: tuple[int, float] | None = None
-    isolate: bool = False
+    isolate: bool = True
 
     def __post_init__(self) -> None:
         for name in ("stall_timeout", "join_timeout", "world_timeout"):
