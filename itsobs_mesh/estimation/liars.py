@@ -90,8 +90,13 @@ def pair_sd(Ah: np.ndarray, P: np.ndarray, a: int) -> np.ndarray:
     Component c: var = Y_ii + Y_jj − Y_ij − Y_ji with Y_ij = a_c P_ij a_cᵀ, a_c row c of A_h."""
     m = Ah.shape[0]
     lead = P.shape[:-2]
-    P6 = P.reshape(lead + (a, m, a, m)).swapaxes(-3, -2)  # (..., i, j, m, m) = P_ij
-    Y = np.sum((P6 @ Ah.T) * Ah.T, axis=-2)  # (..., i, j, c) = Σ_ab A_ca P_ij,ab A_cb
+    if a * m <= POWERS_MAX:  # small: (I ⊗ A) P (I ⊗ A)ᵀ in two products, its diagonal per component
+        big = np.kron(np.eye(a), Ah)
+        full = (big @ P @ big.T).reshape(lead + (a, m, a, m))
+        Y = np.diagonal(full, axis1=-3, axis2=-1)  # (..., i, j, c)
+    else:
+        P6 = P.reshape(lead + (a, m, a, m)).swapaxes(-3, -2)  # (..., i, j, m, m) = P_ij
+        Y = np.sum((P6 @ Ah.T) * Ah.T, axis=-2)  # (..., i, j, c) = Σ_ab A_ca P_ij,ab A_cb
     D = np.diagonal(Y, axis1=-3, axis2=-2).swapaxes(-1, -2)  # (..., i, c)
     var = D[..., :, None, :] + D[..., None, :, :] - Y - Y.swapaxes(-3, -2)
     return np.sqrt(np.clip(var, 0.0, None))
@@ -245,6 +250,7 @@ Topology = tuple[frozenset, frozenset, frozenset]  # (silent AVs, blocked arcs a
 NOMINAL: Topology = (frozenset(), frozenset(), frozenset())
 CONVERGED_TOL = 1e-12  # the recursion stops iterating once a step changes P by less than this, relatively
 AHEAD_ELEMENTS = 1 << 17  # σ of this many components computed at once on an unchanged network (DisagreementForecast)
+POWERS_MAX = 96  # a block up to this size steps ahead in closed form (Φ's powers), a larger one step by step
 SPARSE_MIN, SPARSE_DENSITY = 48, 0.3  # Φ this large and this sparse is propagated as a sparse product
 
 
@@ -442,6 +448,21 @@ class DisagreementForecast:
         self._Xk = (kx, X)
         return X
 
+    def _powers(self, Phi: np.ndarray, S: np.ndarray, C: int) -> tuple[np.ndarray, np.ndarray]:
+        """(Φ^{c+1}, Σ_{s≤c} Φ^s Σ Φ^sᵀ) for c < C, (C, d, d) each, kept per Φ (and Σ) object."""
+        key = ("powers", id(Phi), id(S))
+        hit = self._ops.get(key)
+        if hit is None or hit[0] is not Phi or hit[1] is not S:
+            powers, noise = np.empty((C,) + Phi.shape), np.empty((C,) + Phi.shape)
+            powers[0], noise[0] = Phi, S
+            for c in range(1, C):
+                powers[c] = Phi @ powers[c - 1]
+                noise[c] = Phi @ noise[c - 1] @ Phi.T + S
+            if len(self._ops) >= 256:
+                self._ops.clear()
+            hit = self._ops[key] = (Phi, S, powers, noise)
+        return hit[2], hit[3]
+
     def _propagate(self, Phi: np.ndarray, P: np.ndarray) -> np.ndarray:
         """Φ P Φᵀ for a symmetric P; a large sparse Φ (each AV mixes only its in-neighbours) as a sparse product."""
         hit = self._ops.get(id(Phi))
@@ -540,22 +561,37 @@ class DisagreementForecast:
         self.converged = change < CONVERGED_TOL
 
     def _fill_ahead(self, topology: Topology) -> None:
-        """The next ``_chunk`` steps on ``topology`` (from step ``k``), until converged, and their σ at once."""
-        dyn = self.dynamics.of(*topology)
+        """The next ``_chunk`` steps on ``topology`` (from step ``k``) and their σ at once: for a small block in
+        closed form, P_{k+c} = Φ^{c+1} P Φ^{c+1}ᵀ + Σ_{s≤c} Φ^s Σ Φ^sᵀ (the powers kept per network, so a
+        network that recurs costs two products per chunk), else step by step.  Converged is checked on the
+        chunk's last step."""
+        C = self._chunk
+        stacks, change = [], 0.0
+        for h, (_, Phi, S) in enumerate(self.dynamics.of(*topology)):
+            P = self.P[h]
+            if Phi.shape[0] <= POWERS_MAX:
+                powers, noise = self._powers(Phi, S, C)
+                st = powers @ P @ powers.swapaxes(1, 2)
+                st += noise
+                st = 0.5 * (st + st.swapaxes(1, 2))
+            else:
+                st = np.empty((C,) + P.shape)
+                cur = P
+                for c in range(C):
+                    cur = self._propagate(Phi, cur) + S
+                    cur = 0.5 * (cur + cur.T)
+                    st[c] = cur
+            if st.size:
+                last, before = st[-1], st[-2] if C > 1 else P
+                scale = float(np.max(np.abs(last)))
+                if scale > 0:
+                    change = max(change, float(np.max(np.abs(last - before))) / scale)
+            stacks.append(st)
+        done = change < CONVERGED_TOL
         P, entries = self.P, []
-        last = self._chunk - 1
-        for c in range(self._chunk):
-            change, newP = 0.0, []
-            for h, (_, Phi, S) in enumerate(dyn):
-                Pn = self._propagate(Phi, P[h]) + S
-                Pn = 0.5 * (Pn + Pn.T)
-                if c == last and Pn.size:  # convergence is checked once per chunk (a chunk more costs nothing else)
-                    scale = float(np.max(np.abs(Pn)))
-                    if scale > 0:
-                        change = max(change, float(np.max(np.abs(Pn - P[h]))) / scale)
-                newP.append(Pn)
-            newP = tuple(newP)
-            entries.append([self.k + c, P, topology, newP, c == last and change < CONVERGED_TOL, None])
+        for c in range(C):
+            newP = tuple(st[c] for st in stacks)
+            entries.append([self.k + c, P, topology, newP, done and c == C - 1, None])
             P = newP
         n, N, m = self.n, self.A.shape[0], self.m
         out = np.zeros((len(entries), n, n, N * m))
