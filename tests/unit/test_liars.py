@@ -143,3 +143,81 @@ def test_the_result_names_each_liar_says_what_its_cut_would_blind_and_exits_5_or
     summary = {"per_av": {a: {} for a in s.av_ids}, "steps": 40, "mode": "lockstep", "phases": phases}
     assert run_verdict(dict(summary, liar_records=kept["liar_records"]), None)[0] == EXIT_LIAR_KEPT
     assert run_verdict(dict(summary, liar_records=[]), None) == (0, [])
+
+
+def test_a_declared_isolation_is_forecast_from_its_step_even_when_it_arrives_late(load):
+    """``declare`` takes the recursion back to the cut's step: the same σ as a forecast whose network had the
+    arc blocked from that step on; the σ of the steps before it are unchanged."""
+    from itsobs_mesh.estimation.liars import NOMINAL, forecast_of
+
+    s = load("platoon-16")
+    p = default_design(s).params(s, liars=True)
+    arc, cut_at = ("av06", "av05"), 7
+
+    def cut(step):
+        return (frozenset(), frozenset({arc}), frozenset()) if step >= cut_at else NOMINAL
+
+    told, known = forecast_of(p), forecast_of(p)
+    before = [told.sd(k, lambda step: NOMINAL).copy() for k in range(1, 11)]
+    told.declare({arc: cut_at})  # learnt at step 10, three steps after the cut
+    for k in range(11, 40):
+        got, want = told.sd(k, lambda step: NOMINAL), known.sd(k, cut)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    fresh = forecast_of(p)
+    for k in range(1, cut_at + 1):
+        np.testing.assert_allclose(before[k - 1], fresh.sd(k, lambda step: NOMINAL), rtol=1e-12)
+    assert not np.allclose(told.sd(40, lambda step: NOMINAL), forecast_of(p).sd(40, lambda step: NOMINAL))
+
+
+def test_a_declared_isolation_changes_the_forecast_only_and_never_drops_anyone(load):
+    """A neighbour's declaration (even a forged one naming an honest AV) changes the network the receiver's
+    forecast follows, never what it uses: the same posterior, no verdict; a malformed or impossible claim
+    (no such arc, from the future, a second verdict step of the same isolator) is not taken in."""
+    from itsobs_mesh.estimation.liars import NOMINAL, ForecastPool, forecast_of
+    from itsobs_mesh.estimation.step import AvStep
+    from itsobs_mesh.sim.world import initial_estimate
+
+    s = load("paper-fig1")
+    p = default_design(s).params(s, liars=True)
+    a, b, c = 0, 1, 2
+    x = initial_estimate(s)
+    heard = {b: x.copy(), c: x.copy()}  # (the step-1 forecast is the floor: no disagreement at all)
+    plain, told = AvStep(p, a, forecast=ForecastPool(lambda: forecast_of(p))), AvStep(p, a)
+    for k in (1, 2, 3):
+        plain.at_step(k, lambda step: NOMINAL)
+        forged = {b: (("c", "b", 1), ("d", "b", 2), ("a", "zz", 1), ("c", "a", 9)), c: (("b", "c", 1),)}
+        told.at_step(k, lambda step: NOMINAL, forged if k == 3 else None)
+        np.testing.assert_array_equal(plain.step(x, heard, {}), told.step(x, heard, {}))
+        assert plain.last_isolated == told.last_isolated == () and told.isolated == {}
+    # taken in: c cut by b from step 1 (b's earliest verdict step; its step-2 claim goes), b cut by c
+    assert told.declared() == (("b", "c", 1), ("c", "b", 1))
+    assert told._state.forecast.cuts == {("c", "b"): 1, ("b", "c"): 1}
+
+
+def test_an_av_message_carries_its_senders_declared_isolations():
+    from itsobs_mesh.runtime import codec
+
+    m = codec.AvMessage(4, "a", np.zeros(3), None, 0.0, False, (("b", "a", 3),))
+    back = codec.decode_av_message(codec.encode_av_message(m), sender="a", dim=3)
+    assert back.cuts == (("b", "a", 3),)
+    assert codec.decode_av_message(codec.encode_av_message(codec.AvMessage(4, "a", np.zeros(3))), dim=3).cuts == ()
+    for bad in ([["b", "a"]], [["b", "a", 0]], [["", "a", 1]], [["b", "a", True]], "x", [["b", "a", 1.5]]):
+        payload = codec.encode_av_message(m)
+        import msgpack
+
+        o = msgpack.unpackb(payload, raw=False)
+        o["c"] = bad
+        with pytest.raises(codec.CodecError, match="^c: "):
+            codec.decode_av_message(msgpack.packb(o, use_bin_type=True), dim=3)
+
+
+def test_highway_like_isolation_reaches_the_avs_that_do_not_hear_the_liar(load):
+    """platoon-16, a lie from step 1: its neighbours isolate it at once, their messages declare it, and the
+    AVs two hops away know of the cut a step later (their forecast is that network): nobody honest named."""
+    s = load("platoon-16")
+    d = default_design(s)
+    liar = s.av_ids.index("av06")
+    r = simulate(s, design=d, steps=40, tamper=_lie(1, liar, 20.0))
+    assert r.liars() == ["av06"]
+    assert all(j == "av06" and k == 1 for k, _, j in r.isolations) and r.isolations
+    assert r.suspicions == ()
