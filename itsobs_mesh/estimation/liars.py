@@ -15,13 +15,23 @@ has, per HDV, the covariance A (P_jj + P_ii − P_ij − P_ji) Aᵀ of the joint
 * the *forecast* (:class:`DisagreementForecast`): P_k = Φ_k P_{k-1} Φ_kᵀ + Σ_k, the time-varying
   Lyapunov recursion of the error covariance from the stated prior at step 0 (every AV starts from the
   same x̂_0, so P_0 = 11ᵀ⊗S₀), with Φ_k, Σ_k the design's error dynamics on the network of step k (the
-  faults in force and the deliveries of that step, ``design.liar_yardstick.ErrorDynamics``); so the
-  initial transient and the transient after a fault are judged with the covariance they are predicted
-  to have, and a steady state is reached by the recursion itself (it stops iterating once it has);
+  faults in force and the deliveries of that step, ``design.liar_yardstick.ErrorDynamics``, minus the
+  arcs the isolations declared to AV i cut, below); so the initial transient and the transient after a
+  fault are judged with the covariance they are predicted to have, and a steady state is reached by the
+  recursion itself (it stops iterating once it has).  On a network that does not change it steps ahead
+  a chunk at a time (in closed form for a small block: Φ's powers, kept per network) and computes the
+  chunk's σ in one array operation;
 * the *floor* ``sigma`` (``ObserverParams.disagreement_sd``, ``design.liar_yardstick``): the largest
   steady state over the nominal network and every network without one AV whose loss the design survives
-  (``ObserverParams.isolable``), so that an isolation by the liar's neighbours — itself such a loss, which
-  the other AVs' forecast does not know of — does not push honest pairs past it.
+  (``ObserverParams.isolable``), so that an isolation not yet known to a forecast (a message lost on the
+  way) does not push honest pairs past it.
+
+Declared isolations.  Each AV's message carries the isolations it knows (``codec.AvMessage.cuts``,
+``step.AvStep.declared``): its own verdicts and those its neighbours' messages declared, as (liar,
+isolator, first step the isolator did not use the liar).  A receiver takes them into its forecast only —
+the network it judges on — and never isolates or drops anyone because of one; a cut that arrives after
+its step takes the recursion back to it (:meth:`DisagreementForecast.declare`; one hop per step, so an
+AV d hops from the isolator learns it d steps late, just when its cut reaches the errors it judges).
 
 At the first step where some component has |δ_ij,c| > G σ_ij,c, G = ``LIAR_SIGMAS``, j is *isolated* if
 it is isolable: AV i no longer uses anything j sends — neither its estimate nor the reading it carries —
@@ -53,7 +63,11 @@ carried as its second moment, which bounds it.  ``peak`` says how near an honest
 
 Attacker model (docs/decisions/liars.md): any number of AVs may send any well-formed estimate on
 their own key (the codec rejects the malformed); each honest AV judges its in-neighbours only and stops
-judging after its first verdict (one liar per neighbourhood).  What a liar cannot hide is a lie larger
+judging after its first verdict (one liar per neighbourhood).  A liar may also declare false isolations
+(of arcs of the scenario's network, one verdict step per isolator): they change only its receivers'
+forecasts, never what anyone uses — mostly widening thresholds (a lie up to the disagreement the declared
+cuts would cause is hidden), and, inside a transient only (never below the floor), possibly narrowing
+one enough that an honest AV is named; docs/decisions/liars.md.  What a liar cannot hide is a lie larger
 than G σ in one component, from step 1 on; what is not caught: lies in its readings (y and R are its own
 claim; the gate's limit too), lies kept below G σ, lies within ``rejoin`` steps of a resume.  The honest
 AVs stay on a stable observer when the isolated set is a failure the design tolerates (one AV for a
@@ -298,16 +312,29 @@ class DisagreementForecast:
         stale error is carried (:meth:`_resume`); either way nothing is judged for ``rejoin`` steps after it.
     floor : numpy.ndarray or None
         (n, n, N·m) the detector's floor (``ObserverParams.disagreement_sd``): :meth:`sd` is at least it.
+    history : int or None
+        Steps of snapshots kept for :meth:`declare`: a declaration is at most the network's diameter of
+        hops (steps) late (``forecast_of``: diameter + 2, at most ``HISTORY``); None: n + 2.
 
     One forecast serves every AV of a run that knows the same declared isolations (it depends on the step,
     the faults and those only): ``simulate`` shares them through a :class:`ForecastPool`, each agent process
     keeps its own.  P's arrays are replaced, never changed in place, so a snapshot or a clone is references.
     """
 
-    HISTORY = 64  # steps of snapshots kept for :meth:`declare` (a declaration travels one hop per step)
+    HISTORY = 64  # steps of snapshots kept for :meth:`declare` at most (a declaration travels one hop per step)
 
     def __init__(
-        self, dynamics, A: np.ndarray, n: int, initial, rejoin: int, start: int = 0, truth=None, Q=None, floor=None
+        self,
+        dynamics,
+        A: np.ndarray,
+        n: int,
+        initial,
+        rejoin: int,
+        start: int = 0,
+        truth=None,
+        Q=None,
+        floor=None,
+        history: int | None = None,
     ):
         self.dynamics, self.A, self.n, self.rejoin = dynamics, A, n, int(rejoin)
         self.floor = None if floor is None else np.asarray(floor, dtype=float)  # (n, n, N·m): σ is at least this
@@ -329,7 +356,7 @@ class DisagreementForecast:
         self._silent_since: dict[str, tuple[int, np.ndarray | None]] = {}
         self._resumed: set[tuple[str, int]] = set()
         self.cuts: dict[tuple[str, str], int] = {}  # declared isolations: arc (liar, isolator) → first step cut
-        self._history: deque = deque(maxlen=max(self.HISTORY, n + 2))
+        self._history: deque = deque(maxlen=min(self.HISTORY, n + 2) if history is None else int(history))
         self._ops: dict[int, tuple] = {}  # id(Φ) → (Φ, its sparse form or None)
         self._ids = tuple(getattr(dynamics, "av_ids", ()))
         # steps computed ahead on an unchanged network, with their σ computed at once (one array operation for
@@ -655,4 +682,20 @@ def forecast_of(params, start: int = 0) -> DisagreementForecast | None:
         truth=params.truth_moment,
         Q=params.process_noise,
         floor=params.disagreement_sd,
+        history=min(DisagreementForecast.HISTORY, _diameter(params.hears) + 2),
     )
+
+
+def _diameter(hears: np.ndarray) -> int:
+    """The most hops a declaration takes between two AVs of the network ``hears`` ([i, j]: i hears j)."""
+    n = hears.shape[0]
+    worst = 0
+    for src in range(n):
+        seen, frontier, d = {src}, [src], 0
+        while frontier:
+            nxt = [i for j in frontier for i in np.flatnonzero(hears[:, j]) if i not in seen]
+            seen.update(nxt)
+            frontier = list(dict.fromkeys(nxt))
+            d += bool(frontier)
+        worst = max(worst, d)
+    return worst

@@ -14,7 +14,7 @@ import numpy as np
 
 from itsobs_mesh.analysis.alarms import Alarm, AlarmTracker
 from itsobs_mesh.design import Design, default_design
-from itsobs_mesh.estimation.liars import NOMINAL, DisagreementForecast, ForecastPool, forecast_of, step_topology
+from itsobs_mesh.estimation.liars import NOMINAL, ForecastPool, forecast_of, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
 from itsobs_mesh.faults import FaultState, topology_changes
@@ -140,7 +140,6 @@ def simulate(
     # the liar detectors' error covariance forecasts: one per set of declared isolations an AV knows
     forecast = ForecastPool(lambda: forecast_of(params)) if isolate and forecast_of(params) is not None else None
     avs = [AvStep(params, i, gate, isolate, forecast) for i in range(n)]
-    keep = DisagreementForecast.HISTORY + 2  # steps of topologies a declaration may take a forecast back over
     topologies: dict[int, tuple] = {}  # the network of each step, as the forecast reads it (liars.step_topology)
     isolations: list[tuple[int, str, str]] = []
     suspicions: list[tuple[int, str, str]] = []  # crossed the threshold, not isolable (liars.py)
@@ -185,7 +184,7 @@ def simulate(
                 quiet, blocked, back = step_topology(state, silent, base.arcs, k, seed, deadline_ms, back)
                 blocked |= {a for a in base.arcs if a[0] in waiting and a[1] not in silent}
                 topologies[k] = (quiet, blocked, back)
-            topologies.pop(k - keep, None)
+            # (every step's is kept: a declaration takes a forecast back, a resumed AV's may start afresh)
         # what each AV's message of this step declares (its isolations after its step k−1: docs/design.md §10)
         sent = {j: d for j in range(n) if (d := avs[j].declared())} if forecast is not None else {}
         new: dict[int, np.ndarray] = {}
