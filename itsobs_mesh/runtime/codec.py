@@ -23,6 +23,7 @@ Message types (all frozen dataclasses):
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -34,8 +35,9 @@ from itsobs_mesh.estimation.observer import Measurement
 
 # 2: a sensor reading names the AVs the world went on without at the step before; 3: an AV message says
 # when it carries no estimate of the step before (``AvMessage.fresh``); 4: a sensor reading of a
-# moving-traffic run carries a :class:`TrafficTick`
-SCHEMA_VERSION = 4
+# moving-traffic run carries a :class:`TrafficTick`; 5: a BeliefMessage packs its numbers in one array, Ω as
+# its upper triangle
+SCHEMA_VERSION = 5
 MAX_PAYLOAD = 8 * 1024 * 1024  # bytes; a bigger payload is rejected before unpacking
 _F8 = np.dtype("<f8")
 _DTYPES = {"<f8": _F8}
@@ -640,31 +642,55 @@ class BeliefMessage:
     fresh: bool = False
 
 
-_BELIEF_FIELDS = frozenset({"k", "s", "P", "q", "kn", "y", "rd", "sg", "at", "tr", "fr"})
+_BELIEF_FIELDS = frozenset({"k", "s", "sh", "a", "kn", "rd", "at", "fr"})
 _BELIEF_PREFIX = _belief_prefix()
 
 
+@functools.lru_cache(maxsize=8)
+def _triangle(m: int) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+    """The upper triangle's (rows, cols) of an m×m matrix, and for each of the m² entries (row-major) its
+    position in that triangle: a symmetric matrix travels as its m(m+1)/2 upper entries and is rebuilt,
+    exactly, with one take."""
+    rows, cols = np.triu_indices(m)
+    where = np.empty((m, m), dtype=np.intp)
+    where[rows, cols] = where[cols, rows] = np.arange(rows.size)
+    return (rows, cols), where.ravel()
+
+
 def encode_belief_message(m: BeliefMessage) -> bytes:
-    y = np.asarray(m.readings, dtype=float)
+    """One packed array of float64 (``a``) carries every number: per HDV block, the upper triangle of Ω,
+    then q, tr P (0 where unknown), the readings (0 where absent) and σ; ``kn`` and ``rd`` carry one byte
+    (0/1) per HDV.  Ω travels as its triangle, so what arrives is symmetric by construction (a belief's Ω
+    is: ``ci_diffusion.Belief`` symmetrises it) and costs 21 numbers of 36 for a 6-state model."""
+    info = np.asarray(m.info, dtype=float)
+    N, mm = info.shape[0], info.shape[1]
+    y = np.asarray(m.readings, dtype=float).reshape(N, -1)
     read = np.isfinite(y).all(axis=1)
     known = np.asarray(m.known, dtype=bool)
     trace = m.trace
     if trace is None:
         trace = np.full(known.shape, np.nan)
-        trace[known] = np.trace(np.linalg.inv(m.info[known]), axis1=1, axis2=2)
+        trace[known] = np.trace(np.linalg.inv(info[known]), axis1=1, axis2=2)
+    (rows, cols), _ = _triangle(mm)
+    blob = np.concatenate(
+        [
+            info[:, rows, cols].ravel(),
+            np.asarray(m.vec, dtype=float).ravel(),
+            np.where(known, trace, 0.0),  # unknown blocks travel as 0
+            np.where(read[:, None], y, 0.0).ravel(),  # absent readings travel as 0 with rd 0
+            np.asarray(m.sigma, dtype=float).ravel(),
+        ]
+    )
     return _pack(
         "ci",
         {
             "k": m.step,
             "s": m.sender,
-            "P": pack_array(m.info),
-            "q": pack_array(m.vec),
-            "kn": [bool(x) for x in m.known],
-            "y": pack_array(np.where(read[:, None], y, 0.0)),  # absent readings travel as 0 with rd false
-            "rd": [bool(x) for x in read],
-            "sg": pack_array(m.sigma),
+            "sh": [N, mm, y.shape[1]],
+            "a": blob.astype("<f8", copy=False).tobytes(),
+            "kn": known.astype(np.uint8).tobytes(),
+            "rd": read.astype(np.uint8).tobytes(),
             "at": float(m.sent_at),
-            "tr": pack_array(np.where(known, trace, 0.0)),  # unknown blocks travel as 0
             "fr": bool(m.fresh),
         },
     )
@@ -677,41 +703,73 @@ def _bools(obj: dict, name: str, n: int) -> np.ndarray:
     return np.array(x, dtype=bool)
 
 
+def _flags(obj: dict, name: str, n: int) -> np.ndarray:
+    """``n`` booleans travelling as one byte each (0 or 1)."""
+    x = obj[name]
+    if type(x) is not bytes or len(x) != n:
+        raise CodecError(f"{name}: expected {n} bytes of 0/1, got {x!r}"[:200])
+    a = np.frombuffer(x, dtype=np.uint8)
+    if a.max(initial=0) > 1:
+        raise CodecError(f"{name}: expected bytes of 0/1, got {x!r}"[:200])
+    return a.view(bool)
+
+
+_BELIEF_PARTS = ("info", "vec", "trace", "readings", "sigma")
+
+
 def decode_belief_message(
     payload: bytes, *, sender: str | None = None, hdvs: int | None = None, m: int | None = None, p: int | None = None
 ) -> BeliefMessage:
     """Decode and validate a :class:`BeliefMessage`; ``hdvs``, ``m``, ``p`` the shapes expected (N, state, read).
 
-    Besides the envelope and finiteness: ``info`` symmetric, positive definite on every block it
-    says it knows; ``sigma`` positive where it read.
+    Besides the envelope and finiteness: ``info`` positive definite on every block it says it knows
+    (symmetric it is by its layout), ``sigma`` positive where it read, ``trace`` positive where it knows.
+    Every AV decodes each neighbour's message every step, so the checks run on the one packed array with
+    a handful of numpy calls (``encode_belief_message``).
     """
     o = _unpack(payload, "ci", _BELIEF_FIELDS)
     step = _int(o, "k", 0)
     who = _str(o, "s")
     if sender is not None and who != sender:
         raise CodecError(f"sender {who!r} does not match its key (AV {sender!r})")
-    info = _unpack_array(o["P"], "info", (hdvs, m, m))
-    N, mm = info.shape[0], info.shape[1]
-    if info.shape[2] != mm:
-        raise CodecError(f"info: blocks of shape {info.shape[1:]} are not square")
-    vec = _unpack_array(o["q"], "vec", (N, mm))
-    known = _bools(o, "kn", N)
-    y = _unpack_array(o["y"], "readings", (N, p))
-    read = _bools(o, "rd", N)
-    sigma = _unpack_array(o["sg"], "sigma", (N,))
-    scale = 1.0 + np.abs(info).max(initial=0.0)
-    if np.abs(info - np.swapaxes(info, 1, 2)).max(initial=0.0) > 2e-9 * scale:  # np.allclose's bound, at most
-        raise CodecError("info: not symmetric")
+    sh = o["sh"]
+    if type(sh) is not list or len(sh) != 3 or not all(type(d) is int and 0 < d <= 100_000 for d in sh):
+        raise CodecError(f"sh: expected [HDVs, state size, readings] as 3 positive integers, got {sh!r}"[:200])
+    N, mm, pp = sh
+    for name, want, got in (("HDVs", hdvs, N), ("state size", m, mm), ("readings", p, pp)):
+        if want is not None and got != want:
+            raise CodecError(f"sh: shape {tuple(sh)} != expected ({hdvs}, {m}, {p}): {name} {got} != {want}")
+    T = mm * (mm + 1) // 2
+    i1 = N * T
+    i2 = i1 + N * mm
+    i3 = i2 + N
+    i4 = i3 + N * pp
+    blob = o["a"]
+    if type(blob) is not bytes or len(blob) != 8 * (i4 + N):
+        got = len(blob) if type(blob) is bytes else type(blob).__name__
+        raise CodecError(f"a: expected {8 * (i4 + N)} bytes for shape {tuple(sh)}, got {got}")
+    a = np.frombuffer(blob, dtype=_F8)
+    if not math.isfinite(a.sum()) and not np.isfinite(a).all():  # the sum overflows only near 1e308
+        parts = np.split(a, (i1, i2, i3, i4))
+        bad = next(n for n, part in zip(_BELIEF_PARTS, parts) if not np.isfinite(part).all())
+        raise CodecError(f"{bad}: contains NaN or Inf")
+    known = _flags(o, "kn", N)
+    read = _flags(o, "rd", N)
+    info = a[:i1].reshape(N, T)[:, _triangle(mm)[1]].reshape(N, mm, mm)
+    vec = a[i1:i2].reshape(N, mm)
+    trace = a[i2:i3]
+    y = a[i3:i4].reshape(N, pp)
+    sigma = a[i4:]
     if known.any():
+        blocks, tr = (info, trace) if known.all() else (info[known], trace[known])  # all: no masked copies
         try:
-            np.linalg.cholesky(info[known])
+            np.linalg.cholesky(blocks)
         except np.linalg.LinAlgError:
             raise CodecError("info: not positive definite on a block it says it knows") from None
-    if np.any(sigma[read] <= 0):
+        if tr.min() <= 0:
+            raise CodecError("trace: must be > 0 on every block it says it knows")
+    if read.any() and sigma[read].min() <= 0:
         raise CodecError("sigma: must be > 0 where a reading is sent")
-    trace = _unpack_array(o["tr"], "trace", (N,))
-    if np.any(trace[known] <= 0):
-        raise CodecError("trace: must be > 0 on every block it says it knows")
     fresh = o["fr"]
     if type(fresh) is not bool:
         raise CodecError(f"fr: expected true or false, got {fresh!r}")

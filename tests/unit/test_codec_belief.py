@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import msgpack
@@ -14,7 +15,6 @@ from itsobs_mesh.runtime.codec import (
     CodecError,
     decode_belief_message,
     encode_belief_message,
-    pack_array,
 )
 from itsobs_mesh.scenario import load_scenario
 from itsobs_mesh.traffic.sensing import sensing_plan
@@ -71,32 +71,97 @@ def _payload(frames, **change) -> bytes:
     return msgpack.packb(raw, use_bin_type=True)
 
 
+def _packed(frames, info=None, vec=None, **fields) -> bytes:
+    """AV 1's last message with its Ω or q replaced (through the encoder: the layout stays valid) and
+    then any envelope field replaced."""
+    sc, _, plan, got = frames
+    msg = _message(got[-1], plan, 1, sc.av_ids[1])
+    if info is not None or vec is not None:
+        msg = dataclasses.replace(
+            msg, info=msg.info if info is None else info, vec=msg.vec if vec is None else vec, trace=msg.trace
+        )
+    raw = msgpack.unpackb(encode_belief_message(msg), raw=False)
+    raw.update(fields)
+    return msgpack.packb(raw, use_bin_type=True)
+
+
 def test_garbage_is_rejected_with_the_field(frames):
     sc, _, plan, got = frames
     b = got[-1].beliefs[1]
     N, m = b.vec.shape
-    bad_pd = b.info.copy()
+    p = len(plan.indices)
     j = int(np.flatnonzero(b.known)[0])
+    bad_pd = b.info.copy()
     bad_pd[j] = -np.eye(m)
-    asym = b.info.copy()
-    asym[j, 0, 1] += 1.0
     nan = b.vec.copy()
     nan[0, 0] = np.nan
+    good = msgpack.unpackb(_packed(frames), raw=False)
+    blob = np.frombuffer(good["a"], dtype="<f8").copy()
+    no_sigma = blob.copy()
+    no_sigma[-N:] = 0.0  # σ is the last N numbers
     cases = {
-        "info: not positive definite": {"P": pack_array(bad_pd)},
-        "info: not symmetric": {"P": pack_array(asym)},
-        "vec: contains NaN": {"q": pack_array(nan)},
-        "vec: shape": {"q": pack_array(np.zeros((N + 1, m)))},
+        "info: not positive definite": {"info": bad_pd},
+        "vec: contains NaN": {"vec": nan},
+        "a: expected .* for shape": {"sh": [N + 1, m, p]},  # a shape its numbers do not fill
+        "sh: expected": {"sh": [N, m]},
+        "a: expected": {"a": good["a"][:-8]},
         "kn: expected": {"kn": [1] * N},
-        "sigma: must be > 0": {"sg": pack_array(np.zeros(N)), "rd": [True] * N},
+        "kn: expected bytes of 0/1": {"kn": bytes([2] * N)},
+        "sigma: must be > 0": {"a": no_sigma.tobytes(), "rd": bytes([1] * N)},
+        "fr: expected": {"fr": 1},
         "unexpected x": {"x": 1},
     }
     for reason, change in cases.items():
         with pytest.raises(CodecError, match=reason):
-            decode_belief_message(_payload(frames, **change))
+            decode_belief_message(_packed(frames, **change))
     with pytest.raises(CodecError, match="does not match its key"):
-        decode_belief_message(_payload(frames), sender="someone-else")
+        decode_belief_message(_packed(frames), sender="someone-else")
     with pytest.raises(CodecError, match="shape"):
-        decode_belief_message(_payload(frames), hdvs=N + 1)
+        decode_belief_message(_packed(frames), hdvs=N + 1)
     with pytest.raises(CodecError, match="not msgpack|not a msgpack map"):
         decode_belief_message(b"\xc1garbage")
+
+
+def test_fuzzed_messages_decode_or_fail_with_a_codec_error(frames):
+    """500 mutations of a real message (seeded): flipped bytes, truncations, fields swapped for other values.
+    Each one either decodes to a message as strict as a real one (finite, Ω positive definite where known)
+    or raises CodecError; never another exception."""
+    sc, _, plan, got = frames
+    N, m, p = len(sc.hdv_ids), sc.motion_model().m, len(plan.indices)
+    good = _packed(frames)
+    fields = msgpack.unpackb(good, raw=False)
+    values = [None, True, 0, -1, 2**40, 1.5, "x", b"", b"\x00" * 8, [], [N, m, p], {"d": "<f8"}, [1] * N]
+    rng = np.random.default_rng(20261217)
+    outcomes = {"decoded": 0, "rejected": 0}
+    for _ in range(500):
+        kind = rng.integers(3)
+        if kind == 0:
+            raw = bytearray(good)
+            for at in rng.integers(len(raw), size=rng.integers(1, 6)):
+                raw[at] = int(rng.integers(256))
+            payload = bytes(raw)
+        elif kind == 1:
+            payload = good[: int(rng.integers(len(good)))]
+        else:
+            o = dict(fields)
+            o[sorted(o)[int(rng.integers(len(o)))]] = values[int(rng.integers(len(values)))]
+            payload = msgpack.packb(o, use_bin_type=True)
+        try:
+            back = decode_belief_message(payload, hdvs=N, m=m, p=p)
+        except CodecError:
+            outcomes["rejected"] += 1
+            continue
+        outcomes["decoded"] += 1
+        assert np.isfinite(back.info).all() and np.isfinite(back.vec).all()
+        assert np.array_equal(back.info, np.swapaxes(back.info, 1, 2))
+        if back.known.any():
+            np.linalg.cholesky(back.info[back.known])
+    assert outcomes["rejected"] > 100 and outcomes["decoded"] > 0, outcomes
+
+
+def test_a_belief_message_is_smaller_than_its_arrays(frames):
+    """Ω travels as its upper triangle: the payload is below what the full arrays take."""
+    sc, _, plan, got = frames
+    msg = _message(got[-1], plan, 1, sc.av_ids[1])
+    full = 8 * (msg.info.size + msg.vec.size + msg.readings.size + 2 * msg.sigma.size)
+    assert len(encode_belief_message(msg)) < full

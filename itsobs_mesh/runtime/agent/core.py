@@ -291,6 +291,11 @@ class AgentCore:
         """The key in-neighbour j's messages to this AV come on."""
         return self.keys.msg(j)
 
+    def receivers(self) -> tuple[str, ...]:
+        """The AVs a :class:`Publish` may name in ``to`` (each put on ``keys.to(me, j)``); none here: a
+        fixed network's neighbours all hear ``keys.msg(me)``."""
+        return ()
+
     # ------------------------------------------------------------------ events
     def on_tick(self, key: str, payload: bytes, now: float) -> None:
         """The world's reading of a step for this AV, on ``world/sensor/<me>``."""
@@ -640,10 +645,17 @@ class AgentCore:
             c.stalls += len(missed)
             self._log(
                 logging.WARNING,
-                f"step {step}: gave up on {', '.join(missed)} after {self.config.stall_timeout:.1f} s without a message",
+                f"step {step}: gave up on {', '.join(missed)} after {self.config.stall_timeout:.1f} s without a message"
+                f" (held of them: {self._held_of(missed)}; unused so far {c.unused})",
             )
 
     # ------------------------------------------------------------------ helpers
+    def _held_of(self, senders) -> str:
+        """Which steps' messages of ``senders`` the inbox holds (a stall's diagnosis: none came, or the
+        wrong step's did)."""
+        held = {j: sorted(s for s, got in self.inbox.msgs.items() if j in got) for j in senders}
+        return ", ".join(f"{j} steps {v or 'none'}" for j, v in held.items())
+
     def _message(self, r: codec.SensorReading, fresh: bool = False) -> codec.AvMessage:
         """This AV's one message of a step: its estimate (tampered with, when it plays a compromised
         vehicle) and its reading of the step.  ``sent_at`` is set by the node (a wall clock)."""

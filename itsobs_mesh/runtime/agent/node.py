@@ -143,6 +143,11 @@ class AgentNode:
         ]
         subs += [session.declare_subscriber(self._key_of[j], on_network_thread(self._on_msg)) for j in core.in_nbrs]
         pub = session.declare_publisher(keys.msg(core.me))
+        # every receiver's publisher now, not at its first put: a declared Zenoh 1.x publisher filters on the
+        # writer's side (it sends only once the router has told it of a matching subscriber), so a put right
+        # after its declaration, to an AV just come in range, could be lost
+        for j in core.receivers():
+            self._pub_to(j)
         queryable = session.declare_queryable(keys.status(core.me), self._on_status)
         live = Liveliness(session, keys, self._on_alive)
         token = session.liveliness().declare_token(keys.alive("av", core.me))
