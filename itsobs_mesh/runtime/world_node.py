@@ -46,7 +46,7 @@ from itsobs_mesh.runtime.fault_schedule import WorldFaults
 from itsobs_mesh.runtime.fault_view import is_fault_control
 from itsobs_mesh.runtime.keys import Keys
 from itsobs_mesh.runtime.process import OWNER_GRACE_S, install_signal_handlers, quiet_gc, setup_logging
-from itsobs_mesh.runtime.session import Endpoints, Liveliness, SessionConfigError, open_session
+from itsobs_mesh.runtime.session import Endpoints, KeyPublisher, Liveliness, SessionConfigError, open_session
 from itsobs_mesh.scenario import Scenario, load_scenario
 from itsobs_mesh.sim.metrics import mse as mse_of
 from itsobs_mesh.sim.metrics import steady_state
@@ -348,9 +348,9 @@ class WorldProcess:
             session.declare_subscriber(keys.all_finals, self._on_final),
             session.declare_subscriber(keys.all_ctl, self._on_ctl),
         ]
-        sensor_pubs = {a: session.declare_publisher(keys.sensor(a)) for a in self.ids}
-        truth_pub = session.declare_publisher(keys.truth)
-        progress_pub = session.declare_publisher(keys.progress)
+        sensor_pubs = {a: KeyPublisher(session, keys.sensor(a)) for a in self.ids}  # (not declared: see there)
+        truth_pub = KeyPublisher(session, keys.truth)
+        progress_pub = KeyPublisher(session, keys.progress)
         queryable = session.declare_queryable(keys.world_status, self._on_status)
         self.live = Liveliness(session, keys, self._on_alive)
         token = session.liveliness().declare_token(keys.alive("world", "world"))

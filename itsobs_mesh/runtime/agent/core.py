@@ -291,11 +291,6 @@ class AgentCore:
         """The key in-neighbour j's messages to this AV come on."""
         return self.keys.msg(j)
 
-    def receivers(self) -> tuple[str, ...]:
-        """The AVs a :class:`Publish` may name in ``to`` (each put on ``keys.to(me, j)``); none here: a
-        fixed network's neighbours all hear ``keys.msg(me)``."""
-        return ()
-
     # ------------------------------------------------------------------ events
     def on_tick(self, key: str, payload: bytes, now: float) -> None:
         """The world's reading of a step for this AV, on ``world/sensor/<me>``."""

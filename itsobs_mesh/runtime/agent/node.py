@@ -33,6 +33,7 @@ from itsobs_mesh.runtime.fault_view import FaultTimeline
 from itsobs_mesh.runtime.keys import Keys
 from itsobs_mesh.runtime.process import install_signal_handlers, quiet_gc, setup_logging
 from itsobs_mesh.runtime.session import (
+    KeyPublisher,
     Liveliness,
     SessionConfigError,
     make_config,
@@ -130,7 +131,7 @@ class AgentNode:
     def _pub_to(self, j: str):
         p = self._pubs_to.get(j)
         if p is None:
-            p = self._pubs_to[j] = self.session.declare_publisher(self.keys.to(self.core.me, j))
+            p = self._pubs_to[j] = KeyPublisher(self.session, self.keys.to(self.core.me, j))
         return p
 
     def run(self) -> None:
@@ -142,12 +143,7 @@ class AgentNode:
             session.declare_subscriber(keys.all_ctl, self._on_ctl),
         ]
         subs += [session.declare_subscriber(self._key_of[j], on_network_thread(self._on_msg)) for j in core.in_nbrs]
-        pub = session.declare_publisher(keys.msg(core.me))
-        # every receiver's publisher now, not at its first put: a declared Zenoh 1.x publisher filters on the
-        # writer's side (it sends only once the router has told it of a matching subscriber), so a put right
-        # after its declaration, to an AV just come in range, could be lost
-        for j in core.receivers():
-            self._pub_to(j)
+        pub = KeyPublisher(session, keys.msg(core.me))
         queryable = session.declare_queryable(keys.status(core.me), self._on_status)
         live = Liveliness(session, keys, self._on_alive)
         token = session.liveliness().declare_token(keys.alive("av", core.me))

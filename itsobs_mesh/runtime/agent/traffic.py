@@ -117,10 +117,6 @@ class TrafficAgentCore(AgentCore):
         """Only the messages j puts to this AV (when its radio reaches it), not j's to the world."""
         return self.keys.to(j, self.me)
 
-    def receivers(self) -> tuple[str, ...]:
-        """Every other AV: any may come in range."""
-        return self.out_nbrs
-
     def _observer_status(self) -> dict:
         return {"certificate": None, "gate_flags": {}, "active_steps": self.active_steps}
 
