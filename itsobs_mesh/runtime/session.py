@@ -231,11 +231,13 @@ class KeyPublisher:
     """Puts on one key through the session (``Session.put``), in place of a declared Zenoh publisher.
 
     A declared Zenoh 1.x publisher filters on the writer's side: it sends only while the router has told it
-    of a matching subscriber.  Measured, lockstep dense-32 (32 agents, ~12 receivers each, load 8–16), with
-    declared publishers every run had AVs giving up on a neighbour after the 10 s stall timeout — 3 to 29
-    stalls in 150–200 steps, the sender's message of that step missing at some receivers while the same
-    step's put on another key arrived — and then the run no longer equalled ``simulate``; with session puts,
-    0 stalls in 5 runs.  A session put costs ~5 µs more (20 against 15 µs of CPU for a 6 kB payload)."""
+    of a matching subscriber.  Measured, lockstep dense-32 (32 agents, ~12 receivers each, load 8–20;
+    docs/decisions/traffic-runtime.md): with declared publishers every run had AVs giving up on a neighbour
+    after the 10 s stall timeout (3 to 29 stalls in 150–200 steps: the sender's message of that step missing
+    at some receivers while its put of the same step on another key arrived), so the run no longer equalled
+    ``simulate``; with the AVs' puts through the session the AVs' stalls went (0 in 5 runs) but the world
+    still missed AVs' messages at step 2 in 2 of them; with every put through the session, 0 stalls in 3
+    runs.  A session put costs ~5 µs more (20 against 15 µs of CPU for a 6 kB payload)."""
 
     __slots__ = ("_session", "key")
 
