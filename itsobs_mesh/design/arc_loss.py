@@ -1,4 +1,4 @@
-"""Mean-square stability of a design under i.i.d. arc loss (docs/design.md §3).
+"""Mean-square stability and the steady MSE of a design under i.i.d. arc loss (docs/design.md §3).
 
 The fault-tolerant design certifies single link failures; heavy random loss is another regime.  With
 each arc j→i losing its message independently with probability p at every step (the ``loss`` fault of
@@ -19,6 +19,16 @@ slowly near ρ = 1: 1.002 after 400 steps on paper-fig1, where the exact value i
 (``DENSE_STATES``) build T's matrix and take all its eigenvalues.  At p = 0 ρ(T) = ρ(Φ)² of the nominal
 design.  In-degrees above ``MAX_DEGREE`` are refused (2^|N_i| heard sets).
 
+The error's second moment is also *bounded*, not only stable: with G_i(S) = I − K_i D_i(S), AV i's error
+is e_i = Φ_i(S) e − G_i(S) w + K_i Σ_{j∈S∪{i}} C_jᵀ μ_j (w the HDV's process noise, common to all AVs; μ_j
+sensor j's noise, common to every AV that uses it), so P_k = T(P_{k−1}) + Σ(p) with Σ(p) the noise's
+second moment over the heard sets (``_SecondMoment.noise``: E[G_i] Q E[G_i']ᵀ plus the readings i and i'
+both used, off the diagonal; E_S[G_i Q G_iᵀ] plus each reading i uses, with its probability, on it).
+``steady_mse`` solves the fixed point P = T(P) + Σ(p) per HDV block (GMRES on the operator, refined on the
+true residual; small blocks directly): each AV's steady MSE under the loss, exact in expectation for the
+linear jump system (the gate, which drops wild blocks, is outside it); at p = 0 it is the closed-form
+steady state (``covariance.steady_state``).  Measured against ``simulate`` in tests/unit/test_loss_mse.py.
+
 ``max_tolerated_loss`` bisects p for the largest loss rate with ρ(T) < 1 (to ``LOSS_RESOLUTION``; it
 assumes ρ(T) crosses 1 once on [0, 1], which it does on the shipped scenarios, docs/decisions/liars.md).
 """
@@ -29,17 +39,22 @@ import numpy as np
 
 from itsobs_mesh.analysis.decomposition import hdv_blocks
 from itsobs_mesh.design import Design
+from itsobs_mesh.design.covariance import SteadyState
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario
 
 MAX_DEGREE = 10  # 2^10 heard sets per AV: beyond that the enumeration is refused
 DENSE_STATES = 8  # n·m of a block up to which T's (n·m)² square matrix is built and all its eigenvalues taken
 LOSS_RESOLUTION = 0.01  # max_tolerated_loss's bisection stops at this width
+STEADY_RTOL = 1e-13  # the steady second moment's true residual, relative to Σ(p) (I − T is ill-conditioned near ρ = 1)
+GMRES_RESTART = 200
+REFINEMENTS = 8  # GMRES solves on the true residual before giving up
 
 
-def _local_rows(scenario: Scenario, design: Design, h: int, i: int, nbrs: list[int]) -> np.ndarray:
+def _local_rows(scenario: Scenario, design: Design, h: int, i: int, nbrs: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """(2^|N_i|, m, m(|N_i|+1)): Φ_i(S) on the states of (i, *nbrs) for every heard set S (bit t of the
-    index: neighbour t heard), weights renormalised over S ∪ {i} as the AVs do (``graph.renormalise``)."""
+    index: neighbour t heard), weights renormalised over S ∪ {i} as the AVs do (``graph.renormalise``);
+    and (2^|N_i|, m, m): G_i(S) = I − K_i D_i(S), the gain's share of the noise (``steady_mse``)."""
     from itsobs_mesh.graph.network import renormalise
 
     block = _block(scenario, design, h)
@@ -48,16 +63,18 @@ def _local_rows(scenario: Scenario, design: Design, h: int, i: int, nbrs: list[i
     A, K = block.A, design.gains[i, h]
     CtC = [block.C[j].T @ block.C[j] if block.C[j].shape[0] else np.zeros((m, m)) for j in loc]
     rows = np.zeros((2 ** len(nbrs), m, m * len(loc)))
+    gains = np.zeros((2 ** len(nbrs), m, m))
     w_all = block.W[i, loc]
     for mask in range(2 ** len(nbrs)):
         keep = np.array([True] + [bool(mask >> t & 1) for t in range(len(nbrs))])
         w = renormalise(w_all[None], keep[None])[0]
         D = sum((CtC[t] for t in range(len(loc)) if keep[t]), np.zeros((m, m)))
         G = np.eye(m) - K @ D
+        gains[mask] = G
         for t in range(len(loc)):
             if keep[t] and w[t] != 0.0:
                 rows[mask, :, t * m : (t + 1) * m] = w[t] * (G @ A)
-    return rows
+    return rows, gains
 
 
 _BLOCKS: list = []  # [(scenario, design, blocks)]: the last design's nominal blocks (one map per HDV and p)
@@ -80,15 +97,22 @@ class _SecondMoment:
         self.d = n * m
         self.E = np.zeros((self.d, self.d))
         self.local: list[tuple[np.ndarray, np.ndarray]] = []  # per AV: (state indices, m² × L² map)
+        self.p, self.h, self.nbrs = p, h, []
+        self.gain_terms: list[tuple[np.ndarray, np.ndarray]] = []  # per AV: (E[G_i], E[G_i Q G_iᵀ])
+        Q = _block(scenario, design, h).Q
         for i, me in enumerate(ids):
             nbrs = sorted(ids.index(u) for u, v in base.arcs if v == me and u != me)
             if len(nbrs) > MAX_DEGREE:
                 raise ValueError(f"{me}: in-degree {len(nbrs)} > {MAX_DEGREE}: too many heard sets to enumerate")
-            rows = _local_rows(scenario, design, h, i, nbrs)
+            rows, gains = _local_rows(scenario, design, h, i, nbrs)
             heard = np.array([bin(s).count("1") for s in range(rows.shape[0])])
             q = (1.0 - p) ** heard * p ** (len(nbrs) - heard)
             sel = np.concatenate([np.arange(j * m, (j + 1) * m) for j in [i] + nbrs])
             self.E[i * m : (i + 1) * m, sel] = np.einsum("s,sab->ab", q, rows)
+            self.nbrs.append(nbrs)
+            self.gain_terms.append(
+                (np.einsum("s,sab->ab", q, gains), np.einsum("s,sab,bc,sdc->ad", q, gains, Q, gains))
+            )
             L = sel.size
             X = rows.reshape(rows.shape[0], m * L)
             M = ((X * q[:, None]).T @ X).reshape(m, L, m, L).transpose(0, 2, 1, 3).reshape(m * m, L * L)
@@ -113,6 +137,76 @@ class _SecondMoment:
         start = np.eye(self.d).reshape(-1)  # a positive definite start: T is a positive map
         vals = eigs(op, k=1, which="LM", v0=start, tol=1e-10, return_eigenvectors=False, maxiter=20 * dd)
         return float(np.max(np.abs(vals)))
+
+    def noise(self, scenario: Scenario, design: Design) -> np.ndarray:
+        """Σ(p), the second moment the process and sensor noise add per step (module docstring):
+        E[G_i] Q E[G_i']ᵀ + Σ_j π_ij π_i'j K_i C_jᵀ R_j C_j K_i'ᵀ off the diagonal, E_S[G_i Q G_iᵀ] +
+        Σ_j π_ij K_i C_jᵀ R_j C_j K_iᵀ on it, π_ij the probability that AV i uses reading j (1 its own,
+        1 − p a neighbour's, 0 otherwise)."""
+        block = _block(scenario, design, self.h)
+        m, n = self.m, self.n
+        EG = np.concatenate([eg for eg, _ in self.gain_terms])  # (n·m, m): E[G_i] stacked
+        S = EG @ block.Q @ EG.T
+        sensed = np.zeros((n, m, m))  # per AV i, Σ_j π_ij K_i C_jᵀ R_j C_j K_iᵀ (its own diagonal block)
+        for j in block.sensing():
+            CRC = block.C[j].T @ block.R[j] @ block.C[j]
+            pi = np.array([1.0 if i == j else (1.0 - self.p) if j in self.nbrs[i] else 0.0 for i in range(n)])
+            Z = np.concatenate([pi[i] * design.gains[i, self.h] for i in range(n)])  # (n·m, m)
+            S += Z @ CRC @ Z.T
+            for i in range(n):
+                if pi[i]:
+                    K = design.gains[i, self.h]
+                    sensed[i] += pi[i] * K @ CRC @ K.T
+        for i, (_, GQG) in enumerate(self.gain_terms):
+            S[i * m : (i + 1) * m, i * m : (i + 1) * m] = GQG + sensed[i]
+        return 0.5 * (S + S.T)
+
+    def steady(self, scenario: Scenario, design: Design) -> np.ndarray:
+        """The fixed point P = T(P) + Σ(p): the steady second moment of the error (d × d); call only when
+        ρ(T) < 1.  Small blocks solve T's matrix; others GMRES on (I − T) vec P = vec Σ, from the no-loss
+        Lyapunov solution's scale (vec Σ itself)."""
+        Sigma = self.noise(scenario, design)
+        dd = self.d * self.d
+        b = Sigma.reshape(-1)
+        if self.d <= DENSE_STATES:
+            cols = np.column_stack([self(np.eye(1, dd, k)[0]) for k in range(dd)])
+            x = np.linalg.solve(np.eye(dd) - cols, b)
+        else:
+            from scipy.sparse.linalg import LinearOperator, gmres
+
+            op = LinearOperator((dd, dd), matvec=lambda v: v - self(v), dtype=float)
+            x, scale = np.zeros(dd), np.linalg.norm(b)
+            for _ in range(REFINEMENTS):  # GMRES's own residual estimate drifts: restart on the true one
+                r = b - op.matvec(x)
+                if np.linalg.norm(r) <= STEADY_RTOL * scale:
+                    break
+                dx, _ = gmres(op, r, rtol=1e-6, atol=0.0, restart=min(dd, GMRES_RESTART), maxiter=20)
+                x = x + dx
+            else:
+                raise ArithmeticError(f"GMRES did not reach {STEADY_RTOL} on HDV block {self.h} at p = {self.p}")
+        P = x.reshape(self.d, self.d)
+        return 0.5 * (P + P.T)
+
+
+def steady_mse(scenario: Scenario, design: Design, p: float) -> tuple[float, SteadyState]:
+    """(ρ(T) of the worst block, the steady state) under i.i.d. loss probability ``p`` on every arc:
+    per AV the steady MSE Σ_h tr(P^h_ii) / (N·m) of the fixed point P = T(P) + Σ(p) (module docstring),
+    ``covariance.SteadyState`` with inf where ρ(T) ≥ 1.  At p = 0 it is the design's closed-form steady
+    state (``covariance.steady_state``)."""
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"loss probability {p} outside [0, 1]")
+    n, N = len(scenario.avs), len(scenario.hdvs)
+    m = scenario.motion_model().m
+    per = np.zeros((n, N))
+    covs, rho = [], 0.0
+    for h in range(N):
+        T = _SecondMoment(scenario, design, h, p)
+        r = T.spectral_radius()
+        rho = max(rho, r)
+        P = T.steady(scenario, design) if r < 1.0 else np.full((T.d, T.d), np.inf)
+        covs.append(P)
+        per[:, h] = [np.trace(P[i * m : (i + 1) * m, i * m : (i + 1) * m]) / m for i in range(n)]
+    return rho, SteadyState(scenario.av_ids, scenario.hdv_ids, per.mean(axis=1), per, tuple(covs))
 
 
 def ms_spectral_radius(scenario: Scenario, design: Design, p: float) -> float:
