@@ -45,6 +45,7 @@ from typing import Mapping
 
 import numpy as np
 
+from itsobs_mesh.estimation.fallback import Fallback, FallbackRule, FallbackSpan, LocalFilter
 from itsobs_mesh.estimation.gate import NeighbourGate
 from itsobs_mesh.estimation.liars import DisagreementForecast, LiarDetector, forecast_of
 from itsobs_mesh.estimation.observer import Measurement, ObserverParams, StepPlans
@@ -61,6 +62,8 @@ class _GateState:
     last_suspected: tuple[int, ...] = ()
     forecast: DisagreementForecast | None = None
     forecast_row: object = True  # the forecast σ of this AV's row for the coming step (LiarDetector.judge)
+    k: int = 0  # the step about to be taken (at_step)
+    fallback: Fallback | None = None  # running alone when it hears too little (fallback.py)
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,9 @@ class AvStep:
     forecast : DisagreementForecast or None
         The run's error covariance forecast, shared by every AV of an in-process run; None: this AvStep
         makes its own (an agent process) at its first :meth:`at_step`.
+    fallback : FallbackRule or None
+        Run alone (``estimation/fallback.py``: a local Kalman filter on the AV's own readings) while it
+        hears too little by this rule; None (the default): never.  Needs :meth:`at_step` before each step.
 
     Attributes
     ----------
@@ -103,6 +109,7 @@ class AvStep:
     gate: bool = True
     isolate: bool = False
     forecast: DisagreementForecast | None = field(default=None, repr=False, compare=False)
+    fallback: FallbackRule | None = None
     _plans: StepPlans = field(init=False, repr=False, compare=False)
     _state: _GateState = field(init=False, repr=False, compare=False)
 
@@ -125,17 +132,37 @@ class AvStep:
         self._state.last_isolated = self._state.last_suspected = ()
         self._state.forecast = self.forecast
         self._state.forecast_row = True
+        rule, nbrs = self.fallback, int(self.params.hears[self.i].sum()) - int(self.params.hears[self.i, self.i])
+        before = self._state.fallback
+        self._state.fallback = None if rule is None else Fallback(rule, nbrs, LocalFilter(self.params, self.i))
+        if before is not None and self._state.fallback is not None:  # a restart: its window starts again,
+            if before.alone:  # the spans so far stay (one ends at the step before the restart)
+                before.spans[-1].end = self._state.k
+            self._state.fallback.spans = before.spans
 
     def at_step(self, k: int, topology_of) -> None:
         """The step about to be taken and the network of every step so far (``topology_of(step)`` →
         ``liars.Topology``): the detector's threshold of step k is the forecast's (``liars.py``)."""
         st, p = self._state, self.params
+        st.k = k
         if st.liars is None or p.error_dynamics is None or p.initial_cov is None:
             return
         if st.forecast is None:  # a process of its own: a forecast of its own, from the step it starts at
             st.forecast = forecast_of(p, max(k - 1, 0))
         sd = st.forecast.sd(k, topology_of)
         st.forecast_row = None if sd is None else sd[self.i]
+
+    @property
+    def alone(self) -> bool:
+        """Whether the last step ran alone (``fallback.py``)."""
+        fb = self._state.fallback
+        return fb is not None and fb.alone
+
+    @property
+    def fallback_spans(self) -> list[FallbackSpan]:
+        """The steps this AvStep ran alone (``fallback.py``), in order (a restart forgets them)."""
+        fb = self._state.fallback
+        return [] if fb is None else list(fb.spans)
 
     @property
     def last_flagged(self) -> tuple[int, ...]:
@@ -191,6 +218,9 @@ class AvStep:
         st = self._state
         st.last_flagged = ()
         st.last_isolated = st.last_suspected = ()
+        fb = st.fallback
+        if fb is not None and fb.observe(st.k, sum(1 for j in heard if j != self.i), own is not None):
+            return fb.step(own, readings.get(self.i))  # alone: its own readings through the model
         if st.liars is not None:
             if own is not None:
                 survives = None if st.forecast is None or st.forecast_row is True else st.forecast.survives

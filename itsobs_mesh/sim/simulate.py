@@ -14,6 +14,7 @@ import numpy as np
 
 from itsobs_mesh.analysis.alarms import Alarm, AlarmTracker
 from itsobs_mesh.design import Design, default_design
+from itsobs_mesh.estimation.fallback import FallbackRule
 from itsobs_mesh.estimation.liars import NOMINAL, forecast_of, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
@@ -46,6 +47,8 @@ class SimulationResult:
     isolations: tuple[tuple[int, str, str], ...] = ()
     liar_peak: dict = field(default_factory=dict)  # {av: largest |δ|/(G σ) of a neighbour it kept} (liars.py)
     suspicions: tuple[tuple[int, str, str], ...] = ()  # (step, av, neighbour): past the threshold, not isolable
+    # the spans an AV ran alone, as FallbackSpan.to_json gives them, in step order (estimation/fallback.py)
+    fallbacks: tuple[dict, ...] = ()
 
     def liars(self) -> list[str]:
         """The AVs isolated or suspected, in step order, by an AV not named so far (a liar's own later
@@ -98,6 +101,7 @@ class SimulationResult:
             "liars": self.liars(),
             "liar_records": liar_records(self.scenario, isolated, suspected),
             "liar_peak": self.liar_peak,
+            "fallback": list(self.fallbacks),
         }
 
 
@@ -111,13 +115,15 @@ def simulate(
     gate: bool = True,
     isolate: bool = False,
     tamper: Callable[[int, int, np.ndarray], np.ndarray] | None = None,
+    fallback: FallbackRule | None = None,
 ) -> SimulationResult:
     """Run the scenario in-process: the world, every AV's observer step, the scheduled faults.
 
     ``gate``: each AV's neighbour gate (gate.py; on, as in the runtime).  ``isolate``: each AV's liar
     detector (liars.py; opt-in, as in the runtime; docs/decisions/liars.md).  ``tamper(k, j, x̂)``: for
     experiments with a compromised vehicle, what AV j's neighbours receive at step k instead of its
-    estimate x̂ of step k−1 (its own estimate is not changed).
+    estimate x̂ of step k−1 (its own estimate is not changed).  ``fallback``: each AV runs alone while it
+    hears too little by this rule (estimation/fallback.py; opt-in, as in the runtime).
     """
     if scenario.traffic.kind == "sumo":  # moving traffic has its own run: itsobs_mesh/traffic/simulate.py
         from itsobs_mesh.traffic.simulate import simulate_traffic
@@ -138,7 +144,7 @@ def simulate(
     est: dict[int, np.ndarray] = {i: initial_estimate(scenario) for i in range(n)}
     # the liar detectors' error covariance forecast: one for the run, it depends on the faults only
     forecast = forecast_of(params) if isolate else None
-    avs = [AvStep(params, i, gate, isolate, forecast) for i in range(n)]
+    avs = [AvStep(params, i, gate, isolate, forecast, fallback) for i in range(n)]
     topologies: dict[int, tuple] = {}  # the network of each step, as the forecast reads it (liars.step_topology)
     isolations: list[tuple[int, str, str]] = []
     suspicions: list[tuple[int, str, str]] = []  # crossed the threshold, not isolable (liars.py)
@@ -216,6 +222,8 @@ def simulate(
     flags = {av_ids[i]: {av_ids[j]: c for j, c in s.gate_flags.items()} for i, s in enumerate(avs) if s.gate_flags}
     peaks = {av_ids[i]: s.gate_peak for i, s in enumerate(avs)} if gate else {}
     liar_peaks = {av_ids[i]: s.liar_peak for i, s in enumerate(avs)} if isolate else {}
+    spans = [span.to_json(av_ids[i], scenario.hdv_ids) for i, s in enumerate(avs) for span in s.fallback_spans]
+    spans.sort(key=lambda r: (r["start_step"], av_ids.index(r["av"])))
     return SimulationResult(
         scenario,
         design,
@@ -232,4 +240,5 @@ def simulate(
         tuple(isolations),
         liar_peaks,
         tuple(suspicions),
+        tuple(spans),
     )
