@@ -41,6 +41,18 @@ def add_isolate(p: argparse.ArgumentParser) -> None:
     p.set_defaults(isolate=False)
 
 
+def add_fallback(p: argparse.ArgumentParser) -> None:
+    """``--fallback``: an AV that hears too little runs alone (estimation/fallback.py); off by default."""
+    from itsobs_mesh.estimation.fallback import DEFAULT_RULE
+
+    p.add_argument(
+        "--fallback",
+        action="store_true",
+        help=f"every AV runs on its own readings (a local Kalman filter) while it hears too little: "
+        f"{DEFAULT_RULE.describe()} (estimation/fallback.py)",
+    )
+
+
 def add_steps_seed(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, metavar="N", help="number of steps (default: the scenario's)")
     p.add_argument("--seed", type=int, metavar="S", help="seed of the world's randomness (default: the scenario's)")
@@ -108,6 +120,8 @@ def moving_traffic_run(scenario: Scenario, args) -> Scenario:
         raise CliError(f'{scenario.source}: --design is not supported on a [traffic] kind = "sumo" scenario')
     if getattr(args, "isolate", False):
         raise CliError(f'{scenario.source}: --isolate is not supported on a [traffic] kind = "sumo" scenario')
+    if getattr(args, "fallback", False):
+        raise CliError(f'{scenario.source}: --fallback is not supported on a [traffic] kind = "sumo" scenario')
     from itsobs_mesh.traffic.sumo import import_libsumo
 
     import_libsumo(scenario)

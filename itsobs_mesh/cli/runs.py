@@ -11,6 +11,7 @@ import argparse
 import sys
 
 from itsobs_mesh.cli.options import (
+    add_fallback,
     add_isolate,
     add_json,
     add_scenario,
@@ -75,6 +76,7 @@ def add_run(sub) -> None:
     )
     add_json(p)
     add_isolate(p)
+    add_fallback(p)
     p.set_defaults(func=run_run)
 
 
@@ -119,6 +121,7 @@ def run_run(args) -> int:
         join_timeout=args.join_timeout,
         quiet_zenoh=args.json,
         isolate=args.isolate,
+        fallback=args.fallback,
     )
     n = len(scenario.av_ids)
     with progress_for(args, f"run {scenario.name}") as bar:
@@ -184,6 +187,9 @@ def print_run_summary(s: dict) -> None:
         print(f"  isolated: {r['isolated']} by {r['av']} from step {r['step']}")
     for r in s.get("suspected", []):
         print(f"  suspected (still used): {r['suspected']} by {r['av']} from step {r['step']}")
+    from itsobs_mesh.cli.simulate import print_fallback
+
+    print_fallback(s)
 
 
 def print_traffic_run_summary(s: dict) -> None:
@@ -272,6 +278,7 @@ def add_agent(sub) -> None:
         "(as simulate's tamper; its neighbours' gates should contain it)",
     )
     add_isolate(p)
+    add_fallback(p)
     p.set_defaults(func=run_agent_command)
 
 
@@ -297,6 +304,7 @@ def run_agent_command(args) -> int:
             world_timeout=WORLD_TIMEOUT_S if args.world_timeout is None else args.world_timeout,
             tamper=tamper,
             isolate=args.isolate,
+            fallback=args.fallback,
         )
     except ValueError as exc:
         print(f"itsobs-mesh agent {args.av_id}: error: {exc}", file=sys.stderr)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from typing import TYPE_CHECKING
 
-from itsobs_mesh.cli.options import add_isolate, add_json, add_scenario, add_steps_seed, scenario_of
+from itsobs_mesh.cli.options import add_fallback, add_isolate, add_json, add_scenario, add_steps_seed, scenario_of
 from itsobs_mesh.cli.output import CliError, fmt, print_json, print_story
 from itsobs_mesh.cli.progress import progress_for
 
@@ -46,6 +46,7 @@ def add_simulate(sub) -> None:
     p.add_argument("--baselines", action="store_true", help="traffic scenarios: also central, local and paper")
     p.add_argument("--no-gate", action="store_true", help="run without the neighbour gate (estimation/gate.py)")
     add_isolate(p)
+    add_fallback(p)
     add_json(p)
     p.set_defaults(func=run_simulate)
 
@@ -59,7 +60,16 @@ def run_simulate(args) -> int:
         return _simulate_traffic(args, scenario)
     design = load_design_arg(scenario, args.design, args.force)
     with progress_for(args, f"simulate {scenario.name}") as bar:
-        result = simulate(scenario, design, progress=bar, gate=not args.no_gate, isolate=args.isolate)
+        from itsobs_mesh.estimation.fallback import DEFAULT_RULE
+
+        result = simulate(
+            scenario,
+            design,
+            progress=bar,
+            gate=not args.no_gate,
+            isolate=args.isolate,
+            fallback=DEFAULT_RULE if args.fallback else None,
+        )
     if args.record:
         from itsobs_mesh.runtime.recording import record_simulation
 
@@ -87,9 +97,21 @@ def run_simulate(args) -> int:
         print(f"  isolated: {rec['isolated']} by {rec['av']} from step {rec['step']}")
     for rec in summary["suspected"]:
         print(f"  suspected (still used): {rec['suspected']} by {rec['av']} from step {rec['step']}")
+    print_fallback(summary)
     for line in verdict:
         print(line)
     return code
+
+
+def print_fallback(summary: dict) -> None:
+    """One line per span an AV ran alone (estimation/fallback.py), in the text reports of simulate and run."""
+    for r in summary.get("fallback", []):
+        end = "the end of the run" if r["end_step"] is None else f"step {r['end_step']}"
+        predicted = f"; predicted only (no reading of its own): {', '.join(r['predicted_only'])}"
+        print(
+            f"  alone: {r['av']} from step {r['start_step']} to {end} (heard too little)"
+            + (predicted if r["predicted_only"] else "")
+        )
 
 
 EXIT_DIVERGED = 3  # simulate: some AV's error diverged (README "Exit codes"; before a liar's 5 and 6)

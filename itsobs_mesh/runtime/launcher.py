@@ -272,6 +272,7 @@ def run_scenario(
     on_started: Callable[[dict], None] | None = None,
     world_args: Sequence[str] = (),
     isolate: bool = False,
+    fallback: bool = False,
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
 
@@ -286,6 +287,8 @@ def run_scenario(
     ``workdir`` and, for ``on_ready``, the children's ``pids``.  ``world_args`` are appended to the world's
     command line (experiments: e.g. ``--catch-up-gap``, ``--deadline-fraction``).  ``isolate``: every
     agent runs its liar detector (``estimation/liars.py``), as ``simulate`` (opt-in: ``--isolate``).
+    ``fallback``: every agent runs alone while it hears too little (``estimation/fallback.py``, its
+    ``DEFAULT_RULE``; opt-in: ``--fallback``).
     """
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -309,6 +312,7 @@ def run_scenario(
         topology=topology,
         world_args=tuple(world_args),
         isolate=isolate,
+        fallback=fallback,
     )
     return _Run(options, progress=progress, on_started=on_started, on_ready=on_ready).run()
 
@@ -334,6 +338,8 @@ class _RunSpec:
     topology: str
     world_args: tuple[str, ...]
     isolate: bool = False  # every agent runs its liar detector (estimation/liars.py)
+    fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
+    fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
 
 
 class _Run:
@@ -352,9 +358,9 @@ class _Run:
         self.on_ready = on_ready
         self.scn = load_scenario(spec.scenario)
         self.traffic = self.scn.traffic.kind == "sumo"
-        if self.traffic and (spec.design is not None or spec.isolate):
+        if self.traffic and (spec.design is not None or spec.isolate or spec.fallback):
             raise ValueError(
-                f"{spec.scenario}: traffic.kind: a moving-traffic run takes neither --design nor --isolate "
+                f"{spec.scenario}: traffic.kind: a moving-traffic run takes no --design, --isolate or --fallback "
                 "(its observer is the CI-diffusion filter, docs/design.md §9)"
             )
         self.steps = self.scn.steps if spec.steps is None else spec.steps
@@ -430,7 +436,8 @@ class _Run:
         else:
             self.params = load_params(scn, design_file=design, liars=self.spec.isolate)
         with open(self.setup_file, "wb") as f:
-            pickle.dump(replace(AgentSetup.from_scenario(scn, self.params), isolate=self.spec.isolate), f)
+            setup = AgentSetup.from_scenario(scn, self.params)
+            pickle.dump(replace(setup, isolate=self.spec.isolate, fallback=self.spec.fallback), f)
 
     def _plan_network(self) -> None:
         """Ports, the children's common arguments, the launcher's config and where others reach the run."""
@@ -832,9 +839,17 @@ def _assemble(result_file: Path, statuses: dict, scn: Scenario, params, spawned,
             "gate_flags": {av: st["gate_flags"] for av, st in sorted(statuses.items()) if st.get("gate_flags")},
             # as simulate's: who isolated (suspected) whom from which step (estimation/liars.py)
             **_verdicts(statuses, scn),
+            # as simulate's: the spans each agent ran alone (estimation/fallback.py)
+            "fallback": _fallback_spans(statuses, scn),
         }
     )
     return RunResult(summary, data["mse"], data["estimates"], data["truth"], statuses)
+
+
+def _fallback_spans(statuses: dict[str, dict], scenario: Scenario) -> list[dict]:
+    """The agents' spans alone in simulate's order (start step, then AV order)."""
+    out = [dict(r, av=av) for av, st in statuses.items() for r in st.get("fallback") or ()]
+    return sorted(out, key=lambda r: (r["start_step"], scenario.av_ids.index(r["av"])))
 
 
 def _verdicts(statuses: dict[str, dict], scenario: Scenario) -> dict:
@@ -973,6 +988,7 @@ def launch(
             on_started=on_started,
             extra=extra,
             isolate=o.isolate,
+            fallback=o.fallback,
         )
     finally:
         signal.signal(signal.SIGTERM, old)

@@ -21,6 +21,7 @@ _STR = "a string"
 _IDS = "a list of AV ids"
 _COUNTS = "a map of AV id to count"
 _ISOLATIONS = "a list of {step: integer, isolated: AV id}"
+_SPANS = "a list of {start_step: integer, end_step: integer or null, predicted_only: list of HDV ids}"
 
 #: The fields ``status`` prints or the launcher sums, and what each must be.
 FIELDS = {
@@ -43,6 +44,7 @@ FIELDS = {
     "gate_flags": _COUNTS,
     "isolated": _ISOLATIONS,
     "suspected": _ISOLATIONS,
+    "fallback": _SPANS,
     "received": _INT,
     "deadline_misses": _INT,
     "decode_errors": _INT,
@@ -80,6 +82,16 @@ def _fits(v: Any, want: str) -> bool:
             and set(r) == {"step", "isolated"}
             and _is_int(r["step"])
             and isinstance(r["isolated"], str)
+            for r in v
+        )
+    if want == _SPANS:
+        return isinstance(v, list) and all(
+            isinstance(r, dict)
+            and set(r) == {"start_step", "end_step", "predicted_only"}
+            and _is_int(r["start_step"])
+            and (r["end_step"] is None or _is_int(r["end_step"]))
+            and isinstance(r["predicted_only"], list)
+            and all(isinstance(h, str) for h in r["predicted_only"])
             for r in v
         )
     return isinstance(v, dict) and all(isinstance(k, str) and _is_int(n) for k, n in v.items())  # _COUNTS

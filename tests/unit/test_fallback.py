@@ -83,3 +83,28 @@ def test_an_avstep_alone_predicts_and_keeps_its_spans_through_a_restart():
     assert step.alone and x[0] == 1.0
     step.restart()
     assert [(sp.start, sp.end) for sp in step.fallback_spans] == [(2, 3)] and not step.alone
+
+
+def test_simulate_cli_reports_the_spans_alone_in_json_and_text(tmp_path, capsys):
+    import json
+
+    from itsobs_mesh.cli import main
+    from itsobs_mesh.design import save_design
+    from itsobs_mesh.scenario import scenario_to_toml
+
+    s, d, _ = consensus_reliant(loss=0.95, start=20, end=150)
+    scn_file, dfile = tmp_path / "cr.toml", tmp_path / "cr.npz"
+    scn_file.write_text(scenario_to_toml(s))
+    save_design(d, dfile, s)
+    argv = ["simulate", str(scn_file), "--design", str(dfile), "--steps", "260", "--fallback"]
+    main(argv + ["--json"])
+    out = json.loads(capsys.readouterr().out)
+    want = simulate(s, d, 260, s.seed, fallback=DEFAULT_RULE).summary()["fallback"]
+    assert out["fallback"] == want and want
+    main(argv)
+    text = capsys.readouterr().out
+    first = want[0]
+    assert f"alone: {first['av']} from step {first['start_step']} to step {first['end_step']}" in text
+    assert "predicted only (no reading of its own): h" in text  # c reads nothing
+    main(argv[:-1] + ["--json"])  # without --fallback: no span
+    assert json.loads(capsys.readouterr().out)["fallback"] == []

@@ -40,6 +40,7 @@ from typing import Protocol
 
 import numpy as np
 
+from itsobs_mesh.estimation.fallback import DEFAULT_RULE
 from itsobs_mesh.estimation.liars import NOMINAL, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
@@ -277,7 +278,8 @@ class AgentCore:
         self.in_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[self.i, j])
         self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
         self.dim = params.dim
-        self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", False))
+        rule = DEFAULT_RULE if getattr(setup, "fallback", False) else None  # (estimation/fallback.py)
+        self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", False), fallback=rule)
         self._arcs = tuple(  # every arc of the scenario's network (sender, receiver), for _topology
             (self.ids[j], self.ids[i])
             for i in range(params.n)
@@ -700,6 +702,10 @@ class AgentCore:
             **self._observer_status(),
             "isolated": [{"step": k, "isolated": j} for k, j in self.isolations],
             "suspected": [{"step": k, "isolated": j} for k, j in self.suspicions],
+            "fallback": [
+                {k: v for k, v in sp.to_json(self.me, self.params.hdv_ids).items() if k != "av"}
+                for sp in self.avstep.fallback_spans
+            ],
             **asdict(self.counters),
         }
 

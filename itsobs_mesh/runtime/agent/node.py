@@ -230,7 +230,9 @@ def run_agent(
                 setup = TrafficSetup.from_scenario(scenario)
             else:
                 params = load_params(scenario, options.design, liars=options.isolate)
-                setup = replace(AgentSetup.from_scenario(scenario, params), isolate=options.isolate)
+                setup = replace(
+                    AgentSetup.from_scenario(scenario, params), isolate=options.isolate, fallback=options.fallback
+                )
         keys = Keys(options.run or setup.name)
         config = CoreConfig(
             stall_timeout=options.stall_timeout,

@@ -52,6 +52,7 @@ class AgentSetup:
     sensors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
     initial: np.ndarray | None = field(default=None, repr=False)  # x̂_{0|0}: sim/world.py initial_estimate
     isolate: bool = False  # run the liar detector (estimation/liars.py; opt-in, as in simulate)
+    fallback: bool = False  # run alone while it hears too little (estimation/fallback.py; opt-in, as in simulate)
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario", params: ObserverParams) -> "AgentSetup":
@@ -114,6 +115,8 @@ class AgentOptions:
         Experiments: (from step, offset) — publish estimate + offset, a compromised vehicle.
     isolate : bool
         Run the liar detector (``--isolate``; off by default; a launcher-started agent takes its setup's).
+    fallback : bool
+        Run alone while it hears too little (``--fallback``, ``estimation/fallback.py``; likewise).
     """
 
     av_id: str
@@ -131,6 +134,7 @@ class AgentOptions:
     world_timeout: float = WORLD_TIMEOUT_S
     tamper: tuple[int, float] | None = None
     isolate: bool = False
+    fallback: bool = False
 
     def __post_init__(self) -> None:
         for name in ("stall_timeout", "join_timeout", "world_timeout"):
