@@ -76,7 +76,7 @@ def run_simulate(args) -> int:
         record_simulation(result, args.record)
     summary = result.summary()
     code, verdict = liar_verdict(summary["liar_records"])  # 5: a liar isolated, 6: one still used
-    if summary["diverged"]:
+    if summary["diverged"] or summary["diverged_earlier"]:
         code, verdict = EXIT_DIVERGED, verdict + [diverged_line(summary)]
     if args.json:
         print_json(summary)
@@ -119,15 +119,9 @@ EXIT_DIVERGED = 3  # simulate: some AV's error diverged (README "Exit codes"; be
 
 def diverged_line(summary: dict) -> str:
     """One line naming the diverged AVs and the phases where their error was judged unbounded."""
-    where = [
-        f"{ph['start_step']}–{ph['end_step']}"
-        for ph in summary["phases"]
-        if any(v["bounded"] is False for v in ph["per_av"].values())
-    ]
-    return (
-        f"DIVERGED: {', '.join(summary['diverged'])}; unbounded in phase(s) {', '.join(where) or 'none judged'} "
-        f"(exit {EXIT_DIVERGED})"
-    )
+    from itsobs_mesh.sim.metrics import diverged_text
+
+    return diverged_text(summary["diverged"], summary["phases"], summary.get("diverged_earlier", []), EXIT_DIVERGED)
 
 
 def _simulate_traffic(args, scenario) -> int:

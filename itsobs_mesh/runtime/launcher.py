@@ -1005,24 +1005,19 @@ def run_verdict(summary: dict, mse) -> tuple[int, list[str]]:
     ``summary["overloaded"]``.  Overload wins: a world behind its clock makes every error meaningless;
     then divergence; then a liar (``sim/liar_report.liar_verdict``: 6 still used, 5 isolated)."""
     from itsobs_mesh.sim.liar_report import liar_verdict
-    from itsobs_mesh.sim.metrics import last_phase_unbounded
+    from itsobs_mesh.sim.metrics import diverged_before_end, diverged_text, last_phase_unbounded
 
     diverged = last_phase_unbounded(summary.get("phases") or [])  # as simulate's (sim/simulate.py)
+    av_events = [(e["step"], e.get("kind"), e.get("target")) for e in summary.get("events") or ()]
+    earlier = diverged_before_end(summary.get("phases") or [], summary.get("alarms") or [], av_events)
+    summary["diverged_earlier"] = earlier
     steps = max(int(summary.get("steps") or 0), 1)
     late = int(summary.get("world_overruns") or 0)
     overloaded = summary.get("mode") == "realtime" and late > OVERLOAD_FRACTION * steps
     summary["diverged"], summary["overloaded"] = diverged, overloaded
     code, lines = liar_verdict(summary.get("liar_records") or [])
-    if diverged:
-        where = [
-            f"{ph['start_step']}–{ph['end_step']}"
-            for ph in summary.get("phases", [])
-            if any(v.get("bounded") is False for v in ph.get("per_av", {}).values())
-        ]
-        lines.append(
-            f"DIVERGED: {', '.join(diverged)}; unbounded in phase(s) {', '.join(where) or 'none judged'} "
-            f"(exit {EXIT_DIVERGED})"
-        )
+    if diverged or earlier:
+        lines.append(diverged_text(diverged, summary.get("phases") or [], earlier, EXIT_DIVERGED))
         code = EXIT_DIVERGED
     if overloaded:
         spans = ", ".join(f"{a}–{b}" for a, b in summary.get("world_overrun_spans", [])[:10])

@@ -170,3 +170,54 @@ def last_phase_unbounded(phase_list: list[dict]) -> list[str]:
     if not phase_list:
         return []
     return [av for av, v in phase_list[-1]["per_av"].items() if v.get("bounded") is False]
+
+
+_SILENCING = frozenset({"kill", "pause", "av-lost"})  # the AV takes no step from then on
+_WAKING = frozenset({"restart", "resume", "av-back"})
+
+
+def diverged_before_end(phase_list: list[dict], alarms: list[dict], av_events) -> list[dict]:
+    """The divergences the end-of-run verdict does not see: a phase before the last in which an AV's error
+    was judged unbounded (``is_growing``) although it took every step of the phase and no observability
+    alarm named it then (a blind AV's growing error is the alarm's story).  ``alarms``: ``Alarm.to_json``
+    rows; ``av_events``: (step, kind, av) of the AV faults (kill, pause, resume, restart; the runtime's
+    av-lost and av-back).  Rows {av, start_step, end_step}, in phase then AV order."""
+    events = sorted((int(k), kind, av) for k, kind, av in av_events if kind in _SILENCING | _WAKING)
+    out = []
+    for ph in phase_list[:-1]:
+        start, end = ph["start_step"], ph["end_step"]
+        silent: set[str] = set()
+        for k, kind, av in events:  # silent at the phase's start, or silenced during it
+            if k > end:
+                break
+            if kind in _SILENCING:
+                silent.add(av)
+            elif k <= start:
+                silent.discard(av)
+        blind = {
+            av
+            for a in alarms
+            if a["step"] <= end and (a.get("cleared_step") is None or a["cleared_step"] > start)
+            for av in a["avs"]
+        }
+        for av, v in ph["per_av"].items():
+            if v.get("bounded") is False and av not in silent and av not in blind:
+                out.append({"av": av, "start_step": start, "end_step": end})
+    return out
+
+
+def diverged_text(diverged: list[str], phase_list: list[dict], earlier: list[dict], code: int) -> str:
+    """The DIVERGED line of simulate and run: the AVs whose error grows at the end and the phases judged
+    unbounded, then the earlier divergences (``diverged_before_end``) the run recovered from."""
+    parts = []
+    if diverged:
+        where = [
+            f"{ph['start_step']}–{ph['end_step']}"
+            for ph in phase_list
+            if any(v.get("bounded") is False for v in ph.get("per_av", {}).values())
+        ]
+        parts.append(f"{', '.join(diverged)}; unbounded in phase(s) {', '.join(where) or 'none judged'}")
+    if earlier:
+        rows = ", ".join(f"{r['av']} in {r['start_step']}–{r['end_step']}" for r in earlier)
+        parts.append(f"diverged in an earlier phase (bounded again later): {rows}")
+    return f"DIVERGED: {'; '.join(parts)} (exit {code})"

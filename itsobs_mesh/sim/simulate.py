@@ -22,7 +22,7 @@ from itsobs_mesh.faults import FaultState, topology_changes
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario
 from itsobs_mesh.sim.liar_report import liar_records, liars_named
-from itsobs_mesh.sim.metrics import hdv_errors, last_phase_unbounded, mse, phases
+from itsobs_mesh.sim.metrics import diverged_before_end, hdv_errors, last_phase_unbounded, mse, phases
 from itsobs_mesh.sim.prediction import phase_predictions
 from itsobs_mesh.sim.world import World, initial_estimate
 
@@ -61,6 +61,12 @@ class SimulationResult:
         transient, or starts tighter than its steady state, is not called diverged."""
         return last_phase_unbounded(self.phases())
 
+    def diverged_earlier(self) -> list[dict]:
+        """Divergences in an earlier phase that the run recovered from, while the AV took every step and
+        was not blind (``metrics.diverged_before_end``)."""
+        av_faults = [(f.at, f.kind, f.av) for f in self.scenario.faults if f.av is not None and f.at <= self.steps]
+        return diverged_before_end(self.phases(), [a.to_json() for a in self.alarms], av_faults)
+
     def phases(self) -> list[dict]:
         bounds: dict[int, list[str]] = {}
         for k, text in self.events:
@@ -90,6 +96,7 @@ class SimulationResult:
             "spectral_radius": self.design.spectral_radius,
             "per_av": per_av,
             "diverged": self.diverged(),
+            "diverged_earlier": self.diverged_earlier(),
             "phases": self.phases(),
             "steady_state": predicted,
             "events": [{"step": k, "event": e} for k, e in self.events],

@@ -32,3 +32,20 @@ def test_a_lockstep_run_with_the_fallback_equals_simulate(tmp_path):
     diff = np.abs(res.estimates - sim.estimates)
     assert diff.max() <= 1e-9, diff.max()
     assert res.summary["fallback"] == spans
+
+
+def test_a_lockstep_run_that_diverged_under_loss_and_recovered_exits_3_naming_the_phase(tmp_path):
+    from itsobs_mesh.runtime.launcher import EXIT_DIVERGED, run_verdict
+
+    steps = 260
+    scn, design, _ = consensus_reliant(loss=0.95, start=20, end=150)
+    scn_file = tmp_path / "consensus-reliant.toml"
+    scn_file.write_text(scenario_to_toml(scn))
+    dfile = tmp_path / "consensus-reliant.npz"
+    save_design(design, dfile, scn)
+    sim = simulate(scn, design, steps, scn.seed).summary()
+    assert sim["diverged_earlier"] == [{"av": "a", "start_step": 20, "end_step": 149}]
+    res = run_scenario(scn_file, steps=steps, design=dfile, join_timeout=60, run_timeout=240)
+    code, lines = run_verdict(res.summary, res.mse)
+    assert code == EXIT_DIVERGED and res.summary["diverged_earlier"] == sim["diverged_earlier"]
+    assert any("a in 20–149" in line for line in lines), lines
