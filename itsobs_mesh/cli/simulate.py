@@ -129,6 +129,8 @@ def _simulate_traffic(args, scenario) -> int:
 
     if args.design:
         raise CliError('--design is not supported on a [traffic] kind = "sumo" scenario (the observer needs no design)')
+    if args.fallback:  # its CI-diffusion filter already runs on what each AV holds (docs/design.md §9)
+        raise CliError(f'{scenario.source}: --fallback is not supported on a [traffic] kind = "sumo" scenario')
     recording = None
     if args.record:
         from itsobs_mesh.runtime.recording import RecordingError
