@@ -160,7 +160,7 @@ class AvStep:
 
     @property
     def fallback_spans(self) -> list[FallbackSpan]:
-        """The steps this AvStep ran alone (``fallback.py``), in order (a restart forgets them)."""
+        """The steps this AvStep ran alone (``fallback.py``), in order (kept through a restart)."""
         fb = self._state.fallback
         return [] if fb is None else list(fb.spans)
 
