@@ -78,3 +78,25 @@ def test_an_unstable_loss_rate_predicts_no_finite_mse(load):
     s = load("paper-fig1")
     rho, ss = steady_mse(s, default_design(s), 1.0)
     assert rho >= 1.0 and not np.any(np.isfinite(ss.mse))
+
+
+def test_design_loss_rate_p_prints_each_avs_mse_at_p_next_to_its_no_loss_mse(load, scenario_path, capsys):
+    import json
+
+    from itsobs_mesh.cli import main
+
+    s = load("paper-fig1")
+    _, at_half = steady_mse(s, default_design(s), 0.5)
+    assert main(["design", str(scenario_path("paper-fig1")), "--loss-rate", "0.5", "--json"]) == 0
+    loss = json.loads(capsys.readouterr().out)["loss"]
+    assert loss["p"] == 0.5 and loss["rho_ms"] < 1.0 and loss["reason"] == ""
+    for a, av in enumerate(s.av_ids):
+        row = loss["per_av"][av]
+        assert row["mse_at_p"] == pytest.approx(at_half.mse[a], rel=1e-9)
+        assert row["ratio"] == pytest.approx(row["mse_at_p"] / row["mse_no_loss"])
+    assert main(["design", str(scenario_path("paper-fig1")), "--loss-rate", "0.5"]) == 0
+    assert "predicted steady MSE per AV" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as bad:
+        main(["design", str(scenario_path("paper-fig1")), "--loss-rate", "1.5"])
+    assert bad.value.code == 2
+    assert "a loss probability is in [0, 1], not 1.5" in capsys.readouterr().err
