@@ -339,7 +339,6 @@ class _RunSpec:
     world_args: tuple[str, ...]
     isolate: bool = False  # every agent runs its liar detector (estimation/liars.py)
     fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
-    fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
 
 
 class _Run:
@@ -941,6 +940,7 @@ class RunOptions:
     join_timeout: float = 60.0
     quiet_zenoh: bool = False  # Zenoh logs to stdout: keep a JSON report there parseable
     isolate: bool = False  # every agent runs its liar detector (estimation/liars.py)
+    fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
 
 
 def launch(

@@ -34,18 +34,41 @@ def test_a_lockstep_run_with_the_fallback_equals_simulate(tmp_path):
     assert res.summary["fallback"] == spans
 
 
-def test_a_lockstep_run_that_diverged_under_loss_and_recovered_exits_3_naming_the_phase(tmp_path):
-    from itsobs_mesh.runtime.launcher import EXIT_DIVERGED, run_verdict
+def _cli_run(tmp_path, *extra):
+    import json
+    import os
+    import subprocess
 
-    steps = 260
     scn, design, _ = consensus_reliant(loss=0.95, start=20, end=150)
     scn_file = tmp_path / "consensus-reliant.toml"
     scn_file.write_text(scenario_to_toml(scn))
     dfile = tmp_path / "consensus-reliant.npz"
     save_design(design, dfile, scn)
-    sim = simulate(scn, design, steps, scn.seed).summary()
+    root = Path(__file__).resolve().parents[2]
+    cmd = [sys.executable, "-m", "itsobs_mesh", "run", str(scn_file), "--design", str(dfile), "--steps", "260"]
+    p = subprocess.run(
+        [*cmd, "--json", *extra],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PYTHONPATH=str(root)),
+        cwd=root,
+    )
+    return scn, design, p, (json.loads(p.stdout) if p.stdout.strip().startswith("{") else None)
+
+
+def test_a_lockstep_run_that_diverged_under_loss_and_recovered_exits_3_naming_the_phase(tmp_path):
+    scn, design, p, out = _cli_run(tmp_path)
+    sim = simulate(scn, design, 260, scn.seed).summary()
     assert sim["diverged_earlier"] == [{"av": "a", "start_step": 20, "end_step": 149}]
-    res = run_scenario(scn_file, steps=steps, design=dfile, join_timeout=60, run_timeout=240)
-    code, lines = run_verdict(res.summary, res.mse)
-    assert code == EXIT_DIVERGED and res.summary["diverged_earlier"] == sim["diverged_earlier"]
-    assert any("a in 20–149" in line for line in lines), lines
+    assert p.returncode == 3, p.stderr[-2000:]
+    assert out["diverged_earlier"] == sim["diverged_earlier"] and out["fallback"] == []
+    assert "DIVERGED: diverged in an earlier phase (bounded again later): a in 20–149 (exit 3)" in p.stderr
+
+
+def test_run_fallback_from_the_command_line_reports_the_spans_as_simulate(tmp_path):
+    scn, design, p, out = _cli_run(tmp_path, "--fallback")
+    sim = simulate(scn, design, 260, scn.seed, fallback=DEFAULT_RULE).summary()
+    assert p.returncode == 3, p.stderr[-2000:]  # c reads nothing: alone it only predicts, and diverges
+    assert out["fallback"] == sim["fallback"] and out["diverged_earlier"] == sim["diverged_earlier"]
+    assert [r["av"] for r in out["diverged_earlier"]] == ["c"]
