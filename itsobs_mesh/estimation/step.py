@@ -45,6 +45,7 @@ from typing import Mapping
 
 import numpy as np
 
+from itsobs_mesh.estimation.fallback import Fallback, FallbackRule, FallbackSpan, LocalFilter
 from itsobs_mesh.estimation.gate import NeighbourGate
 from itsobs_mesh.estimation.liars import DisagreementForecast, ForecastPool, LiarDetector, forecast_of
 from itsobs_mesh.estimation.observer import Measurement, ObserverParams, StepPlans
@@ -61,9 +62,10 @@ class _GateState:
     last_suspected: tuple[int, ...] = ()
     forecast: DisagreementForecast | None = None
     forecast_row: object = True  # the forecast σ of this AV's row for the coming step (LiarDetector.judge)
-    k: int = 0  # the step of the last at_step
+    k: int = 0  # the step about to be taken (at_step)
     cuts: dict = field(default_factory=dict)  # the isolations this AV knows: arc (liar, isolator) → first step
     first_cut: dict = field(default_factory=dict)  # isolator → the step of its (one) verdict, as declared
+    fallback: Fallback | None = None  # running alone when it hears too little (fallback.py)
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,9 @@ class AvStep:
         The run's error covariance forecasts, shared by the AVs of an in-process run that know the same
         declared isolations (a pool); None: this AvStep makes its own (an agent process) at its first
         :meth:`at_step`.
+    fallback : FallbackRule or None
+        Run alone (``estimation/fallback.py``: a local Kalman filter on the AV's own readings) while it
+        hears too little by this rule; None (the default): never.  Needs :meth:`at_step` before each step.
 
     Attributes
     ----------
@@ -107,6 +112,7 @@ class AvStep:
     gate: bool = True
     isolate: bool = True
     forecast: ForecastPool | DisagreementForecast | None = field(default=None, repr=False, compare=False)
+    fallback: FallbackRule | None = None
     _plans: StepPlans = field(init=False, repr=False, compare=False)
     _state: _GateState = field(init=False, repr=False, compare=False)
     _index: dict = field(init=False, repr=False, compare=False)
@@ -132,6 +138,13 @@ class AvStep:
         self._state.forecast = None if isinstance(self.forecast, ForecastPool) else self.forecast
         self._state.forecast_row = True
         self._state.cuts, self._state.first_cut = {}, {}
+        rule, nbrs = self.fallback, int(self.params.hears[self.i].sum()) - int(self.params.hears[self.i, self.i])
+        before = self._state.fallback
+        self._state.fallback = None if rule is None else Fallback(rule, nbrs, LocalFilter(self.params, self.i))
+        if before is not None and self._state.fallback is not None:  # a restart: its window starts again,
+            if before.alone:  # the spans so far stay (one ends at the step before the restart)
+                before.spans[-1].end = self._state.k
+            self._state.fallback.spans = before.spans
 
     def at_step(self, k: int, topology_of, declared: Mapping[int, tuple] | None = None) -> None:
         """The step about to be taken, the network of every step so far (``topology_of(step)`` →
@@ -183,6 +196,18 @@ class AvStep:
                     st.cuts = {arc: t for arc, t in st.cuts.items() if arc[1] != b}
                 st.first_cut[b] = s
                 st.cuts[(a, b)] = s
+
+    @property
+    def alone(self) -> bool:
+        """Whether the last step ran alone (``fallback.py``)."""
+        fb = self._state.fallback
+        return fb is not None and fb.alone
+
+    @property
+    def fallback_spans(self) -> list[FallbackSpan]:
+        """The steps this AvStep ran alone (``fallback.py``), in order (kept through a restart)."""
+        fb = self._state.fallback
+        return [] if fb is None else list(fb.spans)
 
     @property
     def last_flagged(self) -> tuple[int, ...]:
@@ -238,6 +263,9 @@ class AvStep:
         st = self._state
         st.last_flagged = ()
         st.last_isolated = st.last_suspected = ()
+        fb = st.fallback
+        if fb is not None and fb.observe(st.k, sum(1 for j in heard if j != self.i), own is not None):
+            return fb.step(own, readings.get(self.i))  # alone: its own readings through the model
         if st.liars is not None:
             if own is not None:
                 survives = None if st.forecast is None or st.forecast_row is True else st.forecast.survives

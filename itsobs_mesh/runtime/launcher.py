@@ -272,6 +272,7 @@ def run_scenario(
     on_started: Callable[[dict], None] | None = None,
     world_args: Sequence[str] = (),
     isolate: bool = True,
+    fallback: bool = False,
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
 
@@ -287,6 +288,8 @@ def run_scenario(
     command line (experiments: e.g. ``--catch-up-gap``, ``--deadline-fraction``).  ``isolate``: every
     agent runs its liar detector (``estimation/liars.py``), as ``simulate`` (on by default; ``--no-isolate``;
     moving traffic has none and ignores it).
+    ``fallback``: every agent runs alone while it hears too little (``estimation/fallback.py``, its
+    ``DEFAULT_RULE``; opt-in: ``--fallback``).
     """
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -310,6 +313,7 @@ def run_scenario(
         topology=topology,
         world_args=tuple(world_args),
         isolate=isolate,
+        fallback=fallback,
     )
     return _Run(options, progress=progress, on_started=on_started, on_ready=on_ready).run()
 
@@ -335,6 +339,7 @@ class _RunSpec:
     topology: str
     world_args: tuple[str, ...]
     isolate: bool = True  # every agent runs its liar detector (estimation/liars.py; moving traffic ignores it)
+    fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
 
 
 class _Run:
@@ -353,9 +358,9 @@ class _Run:
         self.on_ready = on_ready
         self.scn = load_scenario(spec.scenario)
         self.traffic = self.scn.traffic.kind == "sumo"
-        if self.traffic and spec.design is not None:  # (the liar detector does not apply: isolate is ignored)
+        if self.traffic and (spec.design is not None or spec.fallback):  # (the liar detector does not apply: ignored)
             raise ValueError(
-                f"{spec.scenario}: traffic.kind: a moving-traffic run takes no --design "
+                f"{spec.scenario}: traffic.kind: a moving-traffic run takes no --design or --fallback "
                 "(its observer is the CI-diffusion filter, docs/design.md §9)"
             )
         self.steps = self.scn.steps if spec.steps is None else spec.steps
@@ -431,7 +436,8 @@ class _Run:
         else:
             self.params = load_params(scn, design_file=design, liars=self.spec.isolate)
         with open(self.setup_file, "wb") as f:
-            pickle.dump(replace(AgentSetup.from_scenario(scn, self.params), isolate=self.spec.isolate), f)
+            setup = AgentSetup.from_scenario(scn, self.params)
+            pickle.dump(replace(setup, isolate=self.spec.isolate, fallback=self.spec.fallback), f)
 
     def _plan_network(self) -> None:
         """Ports, the children's common arguments, the launcher's config and where others reach the run."""
@@ -833,9 +839,17 @@ def _assemble(result_file: Path, statuses: dict, scn: Scenario, params, spawned,
             "gate_flags": {av: st["gate_flags"] for av, st in sorted(statuses.items()) if st.get("gate_flags")},
             # as simulate's: who isolated (suspected) whom from which step (estimation/liars.py)
             **_verdicts(statuses, scn),
+            # as simulate's: the spans each agent ran alone (estimation/fallback.py)
+            "fallback": _fallback_spans(statuses, scn),
         }
     )
     return RunResult(summary, data["mse"], data["estimates"], data["truth"], statuses)
+
+
+def _fallback_spans(statuses: dict[str, dict], scenario: Scenario) -> list[dict]:
+    """The agents' spans alone in simulate's order (start step, then AV order)."""
+    out = [dict(r, av=av) for av, st in statuses.items() for r in st.get("fallback") or ()]
+    return sorted(out, key=lambda r: (r["start_step"], scenario.av_ids.index(r["av"])))
 
 
 def _verdicts(statuses: dict[str, dict], scenario: Scenario) -> dict:
@@ -927,6 +941,7 @@ class RunOptions:
     join_timeout: float = 60.0
     quiet_zenoh: bool = False  # Zenoh logs to stdout: keep a JSON report there parseable
     isolate: bool = True  # every agent runs its liar detector (estimation/liars.py; moving traffic ignores it)
+    fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
 
 
 def launch(
@@ -974,6 +989,7 @@ def launch(
             on_started=on_started,
             extra=extra,
             isolate=o.isolate,
+            fallback=o.fallback,
         )
     finally:
         signal.signal(signal.SIGTERM, old)
@@ -990,24 +1006,19 @@ def run_verdict(summary: dict, mse) -> tuple[int, list[str]]:
     ``summary["overloaded"]``.  Overload wins: a world behind its clock makes every error meaningless;
     then divergence; then a liar (``sim/liar_report.liar_verdict``: 6 still used, 5 isolated)."""
     from itsobs_mesh.sim.liar_report import liar_verdict
-    from itsobs_mesh.sim.metrics import last_phase_unbounded
+    from itsobs_mesh.sim.metrics import diverged_before_end, diverged_text, last_phase_unbounded
 
     diverged = last_phase_unbounded(summary.get("phases") or [])  # as simulate's (sim/simulate.py)
+    av_events = [(e["step"], e.get("kind"), e.get("target")) for e in summary.get("events") or ()]
+    earlier = diverged_before_end(summary.get("phases") or [], summary.get("alarms") or [], av_events)
+    summary["diverged_earlier"] = earlier
     steps = max(int(summary.get("steps") or 0), 1)
     late = int(summary.get("world_overruns") or 0)
     overloaded = summary.get("mode") == "realtime" and late > OVERLOAD_FRACTION * steps
     summary["diverged"], summary["overloaded"] = diverged, overloaded
     code, lines = liar_verdict(summary.get("liar_records") or [])
-    if diverged:
-        where = [
-            f"{ph['start_step']}–{ph['end_step']}"
-            for ph in summary.get("phases", [])
-            if any(v.get("bounded") is False for v in ph.get("per_av", {}).values())
-        ]
-        lines.append(
-            f"DIVERGED: {', '.join(diverged)}; unbounded in phase(s) {', '.join(where) or 'none judged'} "
-            f"(exit {EXIT_DIVERGED})"
-        )
+    if diverged or earlier:
+        lines.append(diverged_text(diverged, summary.get("phases") or [], earlier, EXIT_DIVERGED))
         code = EXIT_DIVERGED
     if overloaded:
         spans = ", ".join(f"{a}–{b}" for a, b in summary.get("world_overrun_spans", [])[:10])

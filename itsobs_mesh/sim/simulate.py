@@ -14,6 +14,7 @@ import numpy as np
 
 from itsobs_mesh.analysis.alarms import Alarm, AlarmTracker
 from itsobs_mesh.design import Design, default_design
+from itsobs_mesh.estimation.fallback import FallbackRule
 from itsobs_mesh.estimation.liars import NOMINAL, ForecastPool, forecast_of, step_topology
 from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
@@ -21,7 +22,7 @@ from itsobs_mesh.faults import FaultState, topology_changes
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.scenario import Scenario
 from itsobs_mesh.sim.liar_report import liar_records, liars_named
-from itsobs_mesh.sim.metrics import hdv_errors, last_phase_unbounded, mse, phases
+from itsobs_mesh.sim.metrics import diverged_before_end, hdv_errors, last_phase_unbounded, mse, phases
 from itsobs_mesh.sim.prediction import phase_predictions
 from itsobs_mesh.sim.world import World, initial_estimate
 
@@ -46,6 +47,8 @@ class SimulationResult:
     isolations: tuple[tuple[int, str, str], ...] = ()
     liar_peak: dict = field(default_factory=dict)  # {av: largest |δ|/(G σ) of a neighbour it kept} (liars.py)
     suspicions: tuple[tuple[int, str, str], ...] = ()  # (step, av, neighbour): past the threshold, not isolable
+    # the spans an AV ran alone, as FallbackSpan.to_json gives them, in step order (estimation/fallback.py)
+    fallbacks: tuple[dict, ...] = ()
 
     def liars(self) -> list[str]:
         """The AVs isolated or suspected, in step order, by an AV not named so far (a liar's own later
@@ -57,6 +60,12 @@ class SimulationResult:
         steps (``metrics.phases``: a significant trend and a 10× rise), so a run that merely ends inside a
         transient, or starts tighter than its steady state, is not called diverged."""
         return last_phase_unbounded(self.phases())
+
+    def diverged_earlier(self) -> list[dict]:
+        """Divergences in an earlier phase that the run recovered from, while the AV took every step and
+        was not blind (``metrics.diverged_before_end``)."""
+        av_faults = [(f.at, f.kind, f.av) for f in self.scenario.faults if f.av is not None and f.at <= self.steps]
+        return diverged_before_end(self.phases(), [a.to_json() for a in self.alarms], av_faults)
 
     def phases(self) -> list[dict]:
         bounds: dict[int, list[str]] = {}
@@ -87,6 +96,7 @@ class SimulationResult:
             "spectral_radius": self.design.spectral_radius,
             "per_av": per_av,
             "diverged": self.diverged(),
+            "diverged_earlier": self.diverged_earlier(),
             "phases": self.phases(),
             "steady_state": predicted,
             "events": [{"step": k, "event": e} for k, e in self.events],
@@ -98,6 +108,7 @@ class SimulationResult:
             "liars": self.liars(),
             "liar_records": liar_records(self.scenario, isolated, suspected),
             "liar_peak": self.liar_peak,
+            "fallback": list(self.fallbacks),
         }
 
 
@@ -111,6 +122,7 @@ def simulate(
     gate: bool = True,
     isolate: bool = True,
     tamper: Callable[[int, int, np.ndarray], np.ndarray] | None = None,
+    fallback: FallbackRule | None = None,
 ) -> SimulationResult:
     """Run the scenario in-process: the world, every AV's observer step, the scheduled faults.
 
@@ -118,7 +130,8 @@ def simulate(
     detector (liars.py; on by default, as in the runtime; docs/decisions/liars.md); an AV's isolations
     reach its neighbours' forecasts with its next message, as in the runtime (``AvStep.declared``).  ``tamper(k, j, x̂)``: for
     experiments with a compromised vehicle, what AV j's neighbours receive at step k instead of its
-    estimate x̂ of step k−1 (its own estimate is not changed).
+    estimate x̂ of step k−1 (its own estimate is not changed).  ``fallback``: each AV runs alone while it
+    hears too little by this rule (estimation/fallback.py; opt-in, as in the runtime).
     """
     if scenario.traffic.kind == "sumo":  # moving traffic has its own run: itsobs_mesh/traffic/simulate.py
         from itsobs_mesh.traffic.simulate import simulate_traffic
@@ -139,7 +152,7 @@ def simulate(
     est: dict[int, np.ndarray] = {i: initial_estimate(scenario) for i in range(n)}
     # the liar detectors' error covariance forecasts: one per set of declared isolations an AV knows
     forecast = ForecastPool(lambda: forecast_of(params)) if isolate and forecast_of(params) is not None else None
-    avs = [AvStep(params, i, gate, isolate, forecast) for i in range(n)]
+    avs = [AvStep(params, i, gate, isolate, forecast, fallback) for i in range(n)]
     topologies: dict[int, tuple] = {}  # the network of each step, as the forecast reads it (liars.step_topology)
     isolations: list[tuple[int, str, str]] = []
     suspicions: list[tuple[int, str, str]] = []  # crossed the threshold, not isolable (liars.py)
@@ -219,6 +232,8 @@ def simulate(
     flags = {av_ids[i]: {av_ids[j]: c for j, c in s.gate_flags.items()} for i, s in enumerate(avs) if s.gate_flags}
     peaks = {av_ids[i]: s.gate_peak for i, s in enumerate(avs)} if gate else {}
     liar_peaks = {av_ids[i]: s.liar_peak for i, s in enumerate(avs)} if isolate else {}
+    spans = [span.to_json(av_ids[i], scenario.hdv_ids) for i, s in enumerate(avs) for span in s.fallback_spans]
+    spans.sort(key=lambda r: (r["start_step"], av_ids.index(r["av"])))
     return SimulationResult(
         scenario,
         design,
@@ -235,4 +250,5 @@ def simulate(
         tuple(isolations),
         liar_peaks,
         tuple(suspicions),
+        tuple(spans),
     )
