@@ -24,8 +24,9 @@ def test_the_built_design_is_certified_but_not_mean_square_stable_under_heavy_lo
 
 def test_under_heavy_loss_the_plain_observer_diverges_and_the_fallback_stays_bounded():
     s, d, local_mse = consensus_reliant(loss=0.95, start=100, end=900)
-    plain = simulate(s, d, 1200, 1)
-    alone = simulate(s, d, 1200, 1, fallback=DEFAULT_RULE)
+    # the observers alone (the liar detector, on by default, is the next test's subject)
+    plain = simulate(s, d, 1200, 1, isolate=False)
+    alone = simulate(s, d, 1200, 1, fallback=DEFAULT_RULE, isolate=False)
     a, b = 0, 1
     assert plain.fallbacks == ()
     # plain: a's error (an HDV it reads) grows by orders of magnitude during the loss
@@ -44,6 +45,17 @@ def test_under_heavy_loss_the_plain_observer_diverges_and_the_fallback_stays_bou
     # back in the distributed observer: after the loss the two runs become the same observer again
     gap = np.linalg.norm(alone.estimates[-1] - plain.estimates[-1])
     assert gap < 1e-6 * np.linalg.norm(plain.estimates[-1])
+
+
+def test_with_the_detector_on_a_diverging_plain_observer_names_honest_avs_and_the_fallback_does_not():
+    """The liar detector (on by default) judges by the error the design predicts; the plain observer's error
+    diverging under 95 % loss looks like lies (measured: c suspected b at step 359, a isolated c at 903),
+    the fallback's bounded error does not."""
+    s, d, _ = consensus_reliant(loss=0.95, start=100, end=900)
+    plain = simulate(s, d, 1200, 1).summary()
+    alone = simulate(s, d, 1200, 1, fallback=DEFAULT_RULE).summary()
+    assert plain["isolated"] or plain["suspected"]
+    assert alone["isolated"] == [] and alone["suspected"] == []
 
 
 def test_without_loss_the_fallback_changes_nothing():
