@@ -15,7 +15,7 @@ Then (``realtime``) the distributed run of dense-32 at 20 Hz (a world process an
 Zenoh, ``run --mode realtime``): the ticks the world sent late by more than dt/2 (its overruns), the
 rate it held against 20 Hz, the senders' messages the AVs missed at their deadline against every
 delivery the radio made, and the CPU time per step of the world and of all agents (read from /proc)
-against the 100 ms two cores have per 50 ms step.
+and of the launcher (its Zenoh router routes every message) against the 100 ms two cores have per 50 ms step.
 Targets (issue 18.8): on trackable steps coverage within 5 % of central and RMSE ≤ 1.5× central;
 far above local-only; ≥ 200 steps/s on the merge scenario; realtime 20 Hz on dense-32 with zero
 world overruns.
@@ -136,8 +136,10 @@ def realtime(steps: int | None) -> None:
         threading.Thread(target=sample, args=(pids,), daemon=True).start()
         time.sleep(0.3)
         first.update(cpu)
+        first["launcher"] = time.process_time()  # this process: the launcher and its Zenoh router
 
     res = run_scenario(path, mode="realtime", steps=n, join_timeout=120, run_timeout=300 + 3 * n * s.dt, on_ready=ready)
+    launcher = time.process_time() - first.get("launcher", time.process_time())
     d = res.summary
     misses = sum(r.get("deadline_misses") or 0 for r in d["per_av"].values())
     delivered = sum(r.get("received") or 0 for r in d["per_av"].values()) + misses
@@ -158,8 +160,9 @@ def realtime(steps: int | None) -> None:
     )
     print(
         f"   CPU per step: world {1000 * world / max(d['steps'], 1):.1f} ms, all agents "
-        f"{1000 * agents / max(d['steps'], 1):.1f} ms = {(world + agents) / max(d['steps'], 1) / (2 * s.dt):.2f}× "
-        f"the {2000 * s.dt:.0f} ms two cores have per step"
+        f"{1000 * agents / max(d['steps'], 1):.1f} ms, launcher + router {1000 * launcher / max(d['steps'], 1):.1f} ms "
+        f"= {(world + agents + launcher) / max(d['steps'], 1) / (2 * s.dt):.2f}× the {2000 * s.dt:.0f} ms two cores "
+        "have per step"
     )
     with open("/proc/loadavg") as f:
         print(f"   host load average (1 min) at the end: {f.read().split()[0]} on {os.cpu_count()} CPUs")
