@@ -713,10 +713,6 @@ class AgentCore:
             **self._observer_status(),
             "isolated": [{"step": k, "isolated": j} for k, j in self.isolations],
             "suspected": [{"step": k, "isolated": j} for k, j in self.suspicions],
-            "fallback": [
-                {k: v for k, v in sp.to_json(self.me, self.params.hdv_ids).items() if k != "av"}
-                for sp in self.avstep.fallback_spans
-            ],
             **asdict(self.counters),
         }
 
@@ -724,6 +720,10 @@ class AgentCore:
         return {
             "certificate": self.params.certificate,
             "gate_flags": {self.ids[j]: n for j, n in self.avstep.gate_flags.items()},
+            "fallback": [
+                {k: v for k, v in sp.to_json(self.me, self.params.hdv_ids).items() if k != "av"}
+                for sp in self.avstep.fallback_spans
+            ],
         }
 
     # ------------------------------------------------------------------ before the clock starts

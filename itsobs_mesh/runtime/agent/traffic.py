@@ -118,7 +118,8 @@ class TrafficAgentCore(AgentCore):
         return self.keys.to(j, self.me)
 
     def _observer_status(self) -> dict:
-        return {"certificate": None, "gate_flags": {}, "active_steps": self.active_steps}
+        # no fallback: the CI filter with no neighbour is the local Kalman filter already
+        return {"certificate": None, "gate_flags": {}, "fallback": [], "active_steps": self.active_steps}
 
     def _candidates(self) -> tuple[str, ...]:
         return self._step.reading.traffic.senders
