@@ -4,6 +4,7 @@ Kalman filter per AV and a centralized Kalman filter, on the shipped SUMO scenar
     python benchmarks/bench_traffic.py                 # highway-merge and dense-32, 80 s each
     python benchmarks/bench_traffic.py --only merge --steps 400
     python benchmarks/bench_traffic.py --only realtime --steps 400   # `run --mode realtime` of dense-32
+    python benchmarks/bench_traffic.py --only agent     # one dense-32 agent's protocol machine, no Zenoh
 
 For each method: position coverage (fraction of scored AV×HDV×steps with error < 1 m / < 0.5 m) over
 every scored step and over trackable ones, position RMSE (over estimates held) and its ratio to the
@@ -168,17 +169,94 @@ def realtime(steps: int | None) -> None:
         print(f"   host load average (1 min) at the end: {f.read().split()[0]} on {os.cpu_count()} CPUs")
 
 
+def agent(steps: int | None) -> None:
+    """One dense-32 agent's protocol machine without Zenoh (``TrafficAgentCore`` driven directly, as its node
+    drives it): per step a tick naming 12 senders, their 12 BeliefMessages, the poll, its own message
+    encoded.  Its CPU per step against what one of the run's 34 processes has of two cores per 50 ms step
+    (100 / 34 ms), and the codec's share."""
+    from itsobs_mesh.estimation.ci_diffusion import Belief, ci_diffusion_step
+    from itsobs_mesh.runtime import codec
+    from itsobs_mesh.runtime.agent.core import CoreConfig, Publish
+    from itsobs_mesh.runtime.agent.node import _encoded
+    from itsobs_mesh.runtime.agent.traffic import TrafficAgentCore, TrafficSetup
+    from itsobs_mesh.runtime.fault_view import FaultTimeline
+    from itsobs_mesh.runtime.keys import Keys
+
+    s = load_scenario(SCENARIOS / FILES["dense"])
+    setup = TrafficSetup.from_scenario(s)
+    N, m, p = setup.shape
+    n = steps or 200
+    ids = setup.av_ids
+    core = TrafficAgentCore(setup, ids[0], Keys("bench"), FaultTimeline(), CoreConfig(), 0.0)
+    core.prepare()
+    for a in ids:
+        core.on_alive("av", a, True, -1.0)
+    core.on_alive("world", "world", True, -1.0)
+    rng = np.random.default_rng(0)
+    b = Belief.initial(setup.model, N)
+    for _ in range(30):  # a belief that knows every HDV, as in the run
+        b = ci_diffusion_step(setup.model, b, [], rng.normal(size=(1, N, p)), np.full((1, N), 0.5))
+    senders, y, sg = ids[1:13], rng.normal(size=(N, p)), np.full(N, 0.5)
+    total = n + 20
+
+    def tick(k: int) -> bytes:
+        t = codec.TrafficTick(True, tuple(senders), y, sg, tuple(senders))
+        return codec.encode_sensor(codec.SensorReading(k, ids[0], total, None, 0.0, 0.0, -1, (), t))
+
+    ticks = [tick(k) for k in range(1, total + 1)]
+    msgs = [
+        [
+            codec.encode_belief_message(codec.BeliefMessage(k, j, b.info, b.vec, b.known, y, sg, trace=b.trace))
+            for j in senders
+        ]
+        for k in range(1, total + 1)
+    ]
+    tk, mk = core.keys.sensor(ids[0]), [core.inbound_key(j) for j in senders]
+
+    def run(k0: int, k1: int) -> None:
+        for k in range(k0, k1):
+            core.on_tick(tk, ticks[k - 1], 0.0)
+            for a in core.poll(0.0):
+                if type(a) is Publish:
+                    _encoded(a.message)
+            for key, payload in zip(mk, msgs[k - 1]):
+                core.on_message(key, payload, 0.0)
+            for a in core.poll(0.0):
+                if type(a) is Publish:
+                    _encoded(a.message)
+
+    run(1, 21)
+    t0 = time.process_time()
+    run(21, total + 1)
+    per_step = (time.process_time() - t0) / n
+    assert core.k == total and core.counters.decode_errors == 0
+    payload = msgs[0][0]
+    t0 = time.process_time()
+    for _ in range(2000):
+        codec.decode_belief_message(payload, sender=senders[0], hdvs=N, m=m, p=p)
+    decode = (time.process_time() - t0) / 2000
+    budget = 2 * s.dt / (len(ids) + 2)
+    print(f"\n== one {s.name} agent's protocol machine, no Zenoh ({n} steps, 12 senders a step)")
+    print(
+        f"   CPU per step {1000 * per_step:.3f} ms = {per_step / budget:.2f}× its share of two cores at 20 Hz "
+        f"({1000 * budget:.2f} ms); decoding one BeliefMessage ({len(payload)} bytes) {1e6 * decode:.1f} µs, "
+        f"12 of them {12 * decode / per_step:.0%} of the step"
+    )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("merge", "dense", "speed", "realtime"), action="append")
+    ap.add_argument("--only", choices=("merge", "dense", "speed", "agent", "realtime"), action="append")
     ap.add_argument("--steps", type=int, help="steps per scenario (default: the scenario's, 80 s)")
     args = ap.parse_args()
-    parts = args.only or ["merge", "dense", "speed", "realtime"]
+    parts = args.only or ["merge", "dense", "speed", "agent", "realtime"]
     for name in ("merge", "dense"):
         if name in parts:
             quality(name, args.steps)
     if "speed" in parts:
         speed(args.steps)
+    if "agent" in parts:
+        agent(args.steps)
     if "realtime" in parts:
         realtime(args.steps)
     return 0
