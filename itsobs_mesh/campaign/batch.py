@@ -515,10 +515,11 @@ def run_batched(pending: list, finished: Callable, jobs: int = 1) -> None:
             for i, res in _run_batch(batch):
                 finished(i, res)
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+    from itsobs_mesh.campaign.workers import worker_pool
+
+    with worker_pool(jobs) as pool:
         futures = [pool.submit(_run_batch, b) for b in _split(batches, jobs)]
         for fut in as_completed(futures):
             for i, res in fut.result():

@@ -172,10 +172,11 @@ def _execute(pending, finished, *, jobs: int, engine: str, cluster: str | None, 
         for i, g in pending:
             finished(i, run_group(g, engine, runtime_options))
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+    from itsobs_mesh.campaign.workers import worker_pool
+
+    with worker_pool(jobs) as pool:
         futures = {pool.submit(run_group, g, engine, runtime_options): i for i, g in pending}
         for fut in as_completed(futures):
             finished(futures[fut], fut.result())

@@ -14,6 +14,7 @@ from itsobs_mesh.cli.options import add_json
 from itsobs_mesh.cli.progress import progress_for
 
 EXIT_INVARIANTS_FAILED = 1
+EXIT_TERMINATED = 143  # SIGTERM while the workers ran (128 + 15): they were stopped, the finished runs kept
 
 
 def add_campaign(sub) -> None:
@@ -78,6 +79,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     from itsobs_mesh.campaign.driver import run_campaign
     from itsobs_mesh.campaign.spec import load_campaign
     from itsobs_mesh.campaign.summary import summary_table
+    from itsobs_mesh.campaign.workers import CampaignTerminated
 
     spec = load_campaign(args.spec)
     out = Path(args.out or f"runs/campaign-{spec.name}")
@@ -92,6 +94,13 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             )
         except CampaignDirError as exc:
             raise CliError(str(exc)) from None
+        except CampaignTerminated:
+            print(
+                f"campaign {spec.name}: terminated (SIGTERM); its workers were stopped, the finished runs are in "
+                f"{out} (continue with --resume)",
+                file=sys.stderr,
+            )
+            return EXIT_TERMINATED
     if args.json:
         print_json(summary)
     else:
