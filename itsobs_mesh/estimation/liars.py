@@ -668,6 +668,73 @@ class ForecastPool:
         return len(self._by)
 
 
+MAX_PREFIX_STEPS = 5000  # nominal_rows gives up past this many steps without convergence
+
+
+def nominal_rows(params) -> tuple[list[np.ndarray], list[np.ndarray]] | None:
+    """Every AV's σ rows on the nominal network from step 1 until the forecast has converged, for
+    :class:`NominalPrefix`: per AV i its in-neighbours (indices) and (K, their count, N·m) σ of A(e_j − e_i),
+    step K's rows standing for every later step (a converged recursion no longer changes).  None without
+    the detector's fields, or if the forecast has not converged within ``MAX_PREFIX_STEPS``."""
+    f = forecast_of(params)
+    if f is None:
+        return None
+    n = params.n
+    nbrs = [np.array([j for j in np.flatnonzero(params.hears[i]) if j != i], dtype=int) for i in range(n)]
+    rows: list[list[np.ndarray]] = [[] for _ in range(n)]
+    for k in range(1, MAX_PREFIX_STEPS + 1):
+        sd = f.sd(k, lambda _step: NOMINAL)
+        for i in range(n):
+            rows[i].append(sd[i, nbrs[i]])
+        if f.converged:
+            return nbrs, [np.stack(r) for r in rows]
+    return None
+
+
+class NominalPrefix:
+    """One AV's forecast while its run is nominal, from rows computed once for the run (:func:`nominal_rows`,
+    by the launcher): every agent process would otherwise run the same recursion itself, and on highway-32
+    its transient (373 steps at ~10 ms) cost the 32 agents 647 ms of CPU per realtime step against 55 ms
+    without the detector (docs/decisions/liars.md).  At the first step that is not nominal, the first
+    declared isolation, or a start after step 1, it hands over to a forecast of its own (``make(start)``,
+    ``forecast_of``), which computes from step 0 as it always would: the values it gives are that
+    forecast's, bit for bit (``tests/unit/test_liars.py``).
+
+    ``sd(k, ...)`` returns ``{i: row}`` — the one row its AV reads — with NaN for AVs that are not its
+    in-neighbours (never judged)."""
+
+    def __init__(self, i: int, nbrs: np.ndarray, rows: np.ndarray, n: int, make, dynamics, av_ids):
+        self.i, self.nbrs, self.rows = i, np.asarray(nbrs, dtype=int), np.asarray(rows, dtype=float)
+        self.n, self._make, self.dynamics, self._ids = n, make, dynamics, tuple(av_ids)
+        self.real: DisagreementForecast | None = None
+        self._seen = 0  # the last step it answered for on the nominal network
+
+    def _hand_over(self, start: int) -> DisagreementForecast:
+        if self.real is None:
+            self.real = self._make(start)
+        return self.real
+
+    def sd(self, k: int, topology_of):
+        if self.real is None and (k != self._seen + 1 or topology_of(k) != NOMINAL):
+            self._hand_over(0 if self._seen > 0 or k <= 1 else k - 1)
+        if self.real is not None:
+            sd = self.real.sd(k, topology_of)
+            return None if sd is None else {self.i: sd[self.i]}
+        self._seen = k
+        row = np.full((self.n, self.rows.shape[2]), np.nan)
+        row[self.nbrs] = self.rows[min(k, self.rows.shape[0]) - 1]
+        return {self.i: row}
+
+    def declare(self, cuts: Mapping[tuple[str, str], int]) -> None:
+        if cuts:
+            self._hand_over(0).declare(cuts)
+
+    def survives(self, j: int) -> bool:
+        if self.real is not None:
+            return self.real.survives(j)
+        return bool(self.dynamics.survives(frozenset({self._ids[j]}), frozenset()))
+
+
 def forecast_of(params, start: int = 0) -> DisagreementForecast | None:
     """The forecast of ``params`` (``ObserverParams`` with the detector's fields, else None) from ``start``."""
     if params.error_dynamics is None or params.initial_cov is None:

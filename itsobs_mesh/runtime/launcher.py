@@ -57,6 +57,7 @@ import numpy as np
 from itsobs_mesh.graph.network import Network
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent import AgentSetup, TrafficSetup, load_params, setup_logging
+from itsobs_mesh.runtime.agent.setup import write_forecast_rows
 from itsobs_mesh.runtime.fault_coordinator import FaultCoordinator, ProcessOps, signal_child
 from itsobs_mesh.runtime.fault_wire import FaultRequestError
 from itsobs_mesh.runtime.keys import Keys, new_run_id
@@ -435,9 +436,17 @@ class _Run:
             )
         else:
             self.params = load_params(scn, design_file=design, liars=self.spec.isolate)
+        rows = self.workdir / "forecast-rows.npz"  # the detector's nominal forecast, once for every agent
+        have_rows = self.spec.isolate and write_forecast_rows(rows, self.params)
         with open(self.setup_file, "wb") as f:
             setup = AgentSetup.from_scenario(scn, self.params)
-            pickle.dump(replace(setup, isolate=self.spec.isolate, fallback=self.spec.fallback), f)
+            setup = replace(
+                setup,
+                isolate=self.spec.isolate,
+                fallback=self.spec.fallback,
+                forecast_rows=str(rows) if have_rows else None,
+            )
+            pickle.dump(setup, f)
 
     def _plan_network(self) -> None:
         """Ports, the children's common arguments, the launcher's config and where others reach the run."""

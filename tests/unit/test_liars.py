@@ -221,3 +221,37 @@ def test_highway_like_isolation_reaches_the_avs_that_do_not_hear_the_liar(load):
     assert r.liars() == ["av06"]
     assert all(j == "av06" and k == 1 for k, _, j in r.isolations) and r.isolations
     assert r.suspicions == ()
+
+
+@pytest.mark.parametrize("change", ["fault", "declared", "none"])
+def test_the_nominal_prefix_gives_the_rows_of_the_agents_own_forecast(load, change):
+    """The launcher's rows (``nominal_rows``) stand in for an agent's own forecast while the run is nominal, and
+    hand over at the first step that is not (a link down from step 12) or the first declared isolation (at step
+    15, of a cut from step 13): every σ an AV reads equals its own forecast's, on every step, through and
+    after the hand-over."""
+    from itsobs_mesh.estimation.liars import NOMINAL, NominalPrefix, forecast_of, nominal_rows
+
+    s = load("platoon-16")
+    p = default_design(s).params(s, liars=True)
+    nbrs, rows = nominal_rows(p)
+    assert rows[0].shape[0] > 10  # the recursion ran to convergence, not just a step
+    arc = ("av06", "av05")
+    i = s.av_ids.index("av05")
+
+    def topology(step):
+        if change == "fault" and step >= 12:
+            return (frozenset(), frozenset({arc}), frozenset())
+        return NOMINAL
+
+    own = forecast_of(p)
+    prefix = NominalPrefix(i, nbrs[i], rows[i], p.n, lambda start: forecast_of(p, start), p.error_dynamics, s.av_ids)
+    for k in range(1, rows[i].shape[0] + 30):
+        if change == "declared" and k >= 15:
+            own.declare({arc: 13})
+            prefix.declare({arc: 13})
+        want, got = own.sd(k, topology), prefix.sd(k, topology)
+        assert (want is None) == (got is None)
+        if want is not None:
+            np.testing.assert_array_equal(got[i][nbrs[i]], want[i][nbrs[i]], err_msg=f"step {k}")
+        assert prefix.survives(s.av_ids.index("av06")) == own.survives(s.av_ids.index("av06"))
+    assert (prefix.real is None) == (change == "none")

@@ -46,7 +46,7 @@ from itsobs_mesh.estimation.observer import Measurement
 from itsobs_mesh.estimation.step import AvStep
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent.inbox import Inbox
-from itsobs_mesh.runtime.agent.setup import WORLD_TIMEOUT_S, AgentSetup
+from itsobs_mesh.runtime.agent.setup import WORLD_TIMEOUT_S, AgentSetup, nominal_prefix
 from itsobs_mesh.runtime.fault_view import ArcFaults, is_fault_control
 from itsobs_mesh.runtime.keys import Keys, check_id
 from itsobs_mesh.runtime.process import OWNER_GRACE_S
@@ -280,7 +280,10 @@ class AgentCore:
         self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
         self.dim = params.dim
         rule = DEFAULT_RULE if getattr(setup, "fallback", False) else None  # (estimation/fallback.py)
-        self.avstep = AvStep(params, self.i, isolate=getattr(setup, "isolate", True), fallback=rule)
+        isolate, rows = getattr(setup, "isolate", True), getattr(setup, "forecast_rows", None)
+        # the launcher's nominal forecast rows, where it wrote them: this process need not run the recursion
+        forecast = nominal_prefix(rows, params, self.i) if isolate and rows else None
+        self.avstep = AvStep(params, self.i, isolate=isolate, forecast=forecast, fallback=rule)
         self._arcs = tuple(  # every arc of the scenario's network (sender, receiver), for _topology
             (self.ids[j], self.ids[i])
             for i in range(params.n)

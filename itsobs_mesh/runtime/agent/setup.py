@@ -53,6 +53,8 @@ class AgentSetup:
     initial: np.ndarray | None = field(default=None, repr=False)  # x̂_{0|0}: sim/world.py initial_estimate
     isolate: bool = True  # run the liar detector (estimation/liars.py; on by default, as in simulate)
     fallback: bool = False  # run alone while it hears too little (estimation/fallback.py; opt-in, as in simulate)
+    # the launcher's nominal forecast rows (.npz, liars.nominal_rows), or None: each agent computes its own
+    forecast_rows: str | None = None
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario", params: ObserverParams) -> "AgentSetup":
@@ -79,6 +81,32 @@ def load_setup(path: str | Path):
     if not isinstance(setup, (AgentSetup, TrafficSetup)):
         raise ValueError(f"{path}: not an agent setup written by the launcher")
     return setup
+
+
+def write_forecast_rows(path: str | Path, params: ObserverParams) -> bool:
+    """The liar detector's nominal forecast rows of every AV (``estimation/liars.nominal_rows``) into ``path``
+    (.npz, one pair of arrays per AV, each agent reads its own); False when there is nothing to write."""
+    from itsobs_mesh.estimation.liars import nominal_rows
+
+    got = nominal_rows(params)
+    if got is None:
+        return False
+    nbrs, rows = got
+    arrays = {f"nbrs_{i}": a for i, a in enumerate(nbrs)} | {f"rows_{i}": r for i, r in enumerate(rows)}
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+    return True
+
+
+def nominal_prefix(path: str | Path, params: ObserverParams, i: int):
+    """AV i's :class:`estimation.liars.NominalPrefix` from the launcher's rows (``write_forecast_rows``)."""
+    from itsobs_mesh.estimation.liars import NominalPrefix, forecast_of
+
+    with np.load(path) as z:
+        nbrs, rows = z[f"nbrs_{i}"], z[f"rows_{i}"]
+    return NominalPrefix(
+        i, nbrs, rows, params.n, lambda start: forecast_of(params, start), params.error_dynamics, params.av_ids
+    )
 
 
 def load_params(scenario: "Scenario", design_file: str | Path | None = None, liars: bool = True) -> ObserverParams:
