@@ -22,6 +22,12 @@ one-off setup (its yardstick, ``design.liar_yardstick.computed_liar_yardstick``,
 and the per-step price after the forecast has converged.
 
     PYTHONPATH=. python3 benchmarks/bench_attacks.py --only cost [--cost-steps paper-fig1=3000 ...]
+
+``--only realtime``: the detector's price in the distributed run, side by side in one run: per scenario a
+realtime ``run`` of ``--rt-steps`` steps with the detector (the default) and without it, the CPU per step
+of every agent process together (read from /proc), the rate the world held and its late ticks.
+
+    PYTHONPATH=. python3 benchmarks/bench_attacks.py --only realtime [--scenarios highway-32] [--rt-steps 400]
 """
 
 from __future__ import annotations
@@ -105,9 +111,57 @@ def cost(names, steps_of: dict, reps: int) -> None:
         )
 
 
+def realtime_cost(names: list[str], steps: int) -> None:
+    import os
+    import threading
+
+    from itsobs_mesh.runtime.launcher import run_scenario
+
+    tick = os.sysconf("SC_CLK_TCK")
+    for name in names:
+        path = ROOT / "deploy" / "scenarios" / f"{name}.toml"
+        rows = {}
+        for isolate in (True, False):
+            cpu: dict[str, float] = {}
+            first: dict[str, float] = {}
+
+            def sample(pids: dict, cpu=cpu) -> None:
+                while pids:
+                    for who, pid in list(pids.items()):
+                        try:
+                            f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                            cpu[who] = (int(f[11]) + int(f[12])) / tick
+                        except (OSError, IndexError, ValueError):
+                            pids.pop(who)
+                    time.sleep(0.1)
+
+            def ready(info: dict, cpu=cpu, first=first) -> None:  # CPU spent joining is not the steps'
+                pids = {k: v for k, v in info["pids"].items() if k.startswith("av-")}
+                threading.Thread(target=sample, args=(pids,), daemon=True).start()
+                time.sleep(0.3)
+                first.update(cpu)
+
+            res = run_scenario(path, mode="realtime", steps=steps, isolate=isolate, on_ready=ready, join_timeout=120)
+            d = res.summary
+            agents = sum(v - first.get(k, 0.0) for k, v in cpu.items())
+            rows[isolate] = (1000 * agents / max(d["steps"], 1), d["steps"] / d["wall_s"], d["world_overruns"], d)
+        on, off = rows[True], rows[False]
+        print(
+            f"{name}: realtime {steps} steps; agents' CPU per step with the detector {on[0]:.1f} ms, without "
+            f"{off[0]:.1f} ms: x{on[0] / max(off[0], 1e-9):.2f}; held {on[1]:.1f} Hz vs {off[1]:.1f} Hz, late ticks "
+            f"{on[2]} vs {off[2]}; verdicts {len(on[3]['isolated']) + len(on[3]['suspected'])}",
+            flush=True,
+        )
+        with open("/proc/loadavg") as f:
+            print(f"   host load average (1 min) at the end: {f.read().split()[0]}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=["cost"], help="cost: the detector's CPU price instead of the attack table")
+    ap.add_argument(
+        "--only", choices=["cost", "realtime"], help="the detector's CPU price (in simulate, or in a realtime run)"
+    )
+    ap.add_argument("--rt-steps", type=int, default=400, help="--only realtime: steps per run")
     ap.add_argument("--reps", type=int, default=3, help="--only cost: alternated runs per scenario")
     ap.add_argument("--cost-steps", nargs="*", default=[], metavar="NAME=STEPS", help="--only cost: run lengths")
     ap.add_argument("--scenarios", nargs="+", default=["paper-fig1", "platoon-16", "highway-32"])
@@ -117,6 +171,9 @@ def main(argv=None) -> int:
     ap.add_argument("--after", type=int, default=1000, help="steps run after the lie begins")
     ap.add_argument("--window", type=int, default=500, help="the last steps the MSE is measured over")
     a = ap.parse_args(argv)
+    if a.only == "realtime":
+        realtime_cost(a.scenarios, a.rt_steps)
+        return 0
     if a.only == "cost":
         cost(a.scenarios, {k: int(v) for k, v in (x.split("=", 1) for x in a.cost_steps)}, a.reps)
         return 0
