@@ -44,15 +44,21 @@ def add_isolate(p: argparse.ArgumentParser) -> None:
 
 
 def add_fallback(p: argparse.ArgumentParser) -> None:
-    """``--fallback``: an AV that hears too little runs alone (estimation/fallback.py); off by default."""
+    """``--no-fallback``: an AV that hears too little does not run alone (estimation/fallback.py), which it does
+    by default on the command line; ``--fallback`` asks for it.  ``args.fallback`` is None (the default: on,
+    except on moving traffic, whose filter needs none), True or False."""
     from itsobs_mesh.estimation.fallback import DEFAULT_RULE
 
-    p.add_argument(
-        "--fallback",
-        action="store_true",
-        help=f"every AV runs on its own readings (a local Kalman filter) while it hears too little: "
-        f"{DEFAULT_RULE.describe()} (estimation/fallback.py)",
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--no-fallback",
+        dest="fallback",
+        action="store_false",
+        help=f"no fallback; by default every AV runs on its own readings (a local Kalman filter) while it hears "
+        f"too little: {DEFAULT_RULE.describe()} (estimation/fallback.py); moving traffic has none",
     )
+    g.add_argument("--fallback", dest="fallback", action="store_true", help="the default on a model-world scenario")
+    p.set_defaults(fallback=None)
 
 
 def add_steps_seed(p: argparse.ArgumentParser) -> None:
@@ -120,7 +126,7 @@ def moving_traffic_run(scenario: Scenario, args) -> Scenario:
     must be importable (checked before any process starts)."""
     if getattr(args, "design", None):
         raise CliError(f'{scenario.source}: --design is not supported on a [traffic] kind = "sumo" scenario')
-    if getattr(args, "fallback", False):
+    if getattr(args, "fallback", None) is True:
         raise CliError(f'{scenario.source}: --fallback is not supported on a [traffic] kind = "sumo" scenario')
     from itsobs_mesh.traffic.sumo import import_libsumo
 

@@ -121,7 +121,7 @@ def run_run(args) -> int:
         join_timeout=args.join_timeout,
         quiet_zenoh=args.json,
         isolate=args.isolate,
-        fallback=args.fallback,
+        fallback=args.fallback is not False and scenario.traffic.kind != "sumo",  # on unless --no-fallback
     )
     n = len(scenario.av_ids)
     with progress_for(args, f"run {scenario.name}") as bar:
@@ -304,7 +304,7 @@ def run_agent_command(args) -> int:
             world_timeout=WORLD_TIMEOUT_S if args.world_timeout is None else args.world_timeout,
             tamper=tamper,
             isolate=args.isolate,
-            fallback=args.fallback,
+            fallback=args.fallback is not False,  # on unless --no-fallback (a traffic agent has none)
         )
     except ValueError as exc:
         print(f"itsobs-mesh agent {args.av_id}: error: {exc}", file=sys.stderr)

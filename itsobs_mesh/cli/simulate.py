@@ -68,7 +68,7 @@ def run_simulate(args) -> int:
             progress=bar,
             gate=not args.no_gate,
             isolate=args.isolate,
-            fallback=DEFAULT_RULE if args.fallback else None,
+            fallback=None if args.fallback is False else DEFAULT_RULE,  # on unless --no-fallback
         )
     if args.record:
         from itsobs_mesh.runtime.recording import record_simulation
@@ -129,7 +129,7 @@ def _simulate_traffic(args, scenario) -> int:
 
     if args.design:
         raise CliError('--design is not supported on a [traffic] kind = "sumo" scenario (the observer needs no design)')
-    if args.fallback:  # its CI-diffusion filter already runs on what each AV holds (docs/design.md §9)
+    if args.fallback is True:  # its CI-diffusion filter already runs on what each AV holds (docs/design.md §9)
         raise CliError(f'{scenario.source}: --fallback is not supported on a [traffic] kind = "sumo" scenario')
     recording = None
     if args.record:

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from itsobs_mesh.design import save_design
 from itsobs_mesh.estimation.fallback import DEFAULT_RULE
@@ -58,7 +59,7 @@ def _cli_run(tmp_path, *extra):
 
 
 def test_a_lockstep_run_that_diverged_under_loss_and_recovered_exits_3_naming_the_phase(tmp_path):
-    scn, design, p, out = _cli_run(tmp_path)
+    scn, design, p, out = _cli_run(tmp_path, "--no-fallback")  # (the command line's default runs it)
     sim = simulate(scn, design, 260, scn.seed).summary()
     assert sim["diverged_earlier"] == [{"av": "a", "start_step": 20, "end_step": 149}]
     assert p.returncode == 3, p.stderr[-2000:]
@@ -66,8 +67,9 @@ def test_a_lockstep_run_that_diverged_under_loss_and_recovered_exits_3_naming_th
     assert "DIVERGED: diverged in an earlier phase (bounded again later): a in 20–149 (exit 3)" in p.stderr
 
 
-def test_run_fallback_from_the_command_line_reports_the_spans_as_simulate(tmp_path):
-    scn, design, p, out = _cli_run(tmp_path, "--fallback")
+@pytest.mark.parametrize("flag", [(), ("--fallback",)], ids=["default", "explicit"])
+def test_run_fallback_from_the_command_line_reports_the_spans_as_simulate(tmp_path, flag):
+    scn, design, p, out = _cli_run(tmp_path, *flag)
     sim = simulate(scn, design, 260, scn.seed, fallback=DEFAULT_RULE).summary()
     assert p.returncode == 3, p.stderr[-2000:]  # c reads nothing: alone it only predicts, and diverges
     assert out["fallback"] == sim["fallback"] and out["diverged_earlier"] == sim["diverged_earlier"]

@@ -37,10 +37,10 @@ def test_simulate_exits_3_naming_a_divergence_the_run_recovered_from(tmp_path, c
     scn_file.write_text(scenario_to_toml(s))
     save_design(d, dfile, s)
     argv = ["simulate", str(scn_file), "--design", str(dfile), "--steps", "260"]
-    assert main(argv) == EXIT_DIVERGED
+    assert main(argv + ["--no-fallback"]) == EXIT_DIVERGED
     out = capsys.readouterr().out
     assert "DIVERGED: diverged in an earlier phase (bounded again later): a in 20–149 (exit 3)" in out
-    assert main(argv + ["--fallback"]) == EXIT_DIVERGED  # c reads nothing: alone, it only predicts
+    assert main(argv) == EXIT_DIVERGED  # the fallback (the default): c reads nothing, alone it only predicts
     out = capsys.readouterr().out
     assert "DIVERGED: diverged in an earlier phase (bounded again later): c in 20–149 (exit 3)" in out
 

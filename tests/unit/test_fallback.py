@@ -118,5 +118,7 @@ def test_simulate_cli_reports_the_spans_alone_in_json_and_text(tmp_path, capsys)
     first = want[0]
     assert f"alone: {first['av']} from step {first['start_step']} to step {first['end_step']}" in text
     assert "predicted only (no reading of its own): h" in text  # c reads nothing
-    main(argv[:-1] + ["--json"])  # without --fallback: no span
+    main(argv[:-1] + ["--json"])  # the command line's default: the same spans
+    assert json.loads(capsys.readouterr().out)["fallback"] == want
+    main(argv[:-1] + ["--no-fallback", "--json"])  # opted out: no span
     assert json.loads(capsys.readouterr().out)["fallback"] == []
