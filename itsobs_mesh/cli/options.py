@@ -38,9 +38,12 @@ def add_isolate(p: argparse.ArgumentParser) -> None:
         "contradicts the AV's forecast is isolated and named (exit 5/6); moving traffic has none",
     )
     g.add_argument(
-        "--isolate", dest="isolate", action="store_true", help="the default: every AV runs its liar detector"
+        "--isolate",
+        dest="isolate",
+        action="store_true",
+        help="every AV runs its liar detector: the default, except in a realtime run (where it must be asked for)",
     )
-    p.set_defaults(isolate=True)
+    p.set_defaults(isolate=None)  # None: on, except in a realtime run (runtime/launcher.py)
 
 
 def add_fallback(p: argparse.ArgumentParser) -> None:

@@ -67,7 +67,7 @@ def run_simulate(args) -> int:
             design,
             progress=bar,
             gate=not args.no_gate,
-            isolate=args.isolate,
+            isolate=args.isolate is not False,
             fallback=None if args.fallback is False else DEFAULT_RULE,  # on unless --no-fallback
         )
     if args.record:

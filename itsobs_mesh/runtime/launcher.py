@@ -272,7 +272,7 @@ def run_scenario(
     topology: str = "router",
     on_started: Callable[[dict], None] | None = None,
     world_args: Sequence[str] = (),
-    isolate: bool = True,
+    isolate: bool | None = None,
     fallback: bool = False,
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
@@ -287,7 +287,8 @@ def run_scenario(
     has ``run_id``, ``endpoints`` (the launcher's first; agents started by hand connect to it),
     ``workdir`` and, for ``on_ready``, the children's ``pids``.  ``world_args`` are appended to the world's
     command line (experiments: e.g. ``--catch-up-gap``, ``--deadline-fraction``).  ``isolate``: every
-    agent runs its liar detector (``estimation/liars.py``), as ``simulate`` (on by default; ``--no-isolate``;
+    agent runs its liar detector (``estimation/liars.py``), as ``simulate`` (None, the default: in a lockstep
+    run, not in a realtime one — its forecast follows the fault state's deliveries, not the clock's misses; ``--no-isolate``;
     moving traffic has none and ignores it).
     ``fallback``: every agent runs alone while it hears too little (``estimation/fallback.py``, its
     ``DEFAULT_RULE``; opt-in: ``--fallback``).
@@ -339,7 +340,7 @@ class _RunSpec:
     keep_logs: bool
     topology: str
     world_args: tuple[str, ...]
-    isolate: bool = True  # every agent runs its liar detector (estimation/liars.py; moving traffic ignores it)
+    isolate: bool | None = None  # every agent runs its liar detector (None: in lockstep; moving traffic ignores it)
     fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
 
 
@@ -353,6 +354,8 @@ class _Run:
     """
 
     def __init__(self, spec: _RunSpec, *, progress, on_started, on_ready) -> None:
+        if spec.isolate is None:  # the default: the liar detector in lockstep, not in realtime (REALTIME_ISOLATE)
+            spec = replace(spec, isolate=spec.mode != "realtime")
         self.spec = spec
         self.on_progress = progress
         self.on_started = on_started
@@ -949,7 +952,7 @@ class RunOptions:
     record: str | None = None  # a Rerun file written by a recorder process
     join_timeout: float = 60.0
     quiet_zenoh: bool = False  # Zenoh logs to stdout: keep a JSON report there parseable
-    isolate: bool = True  # every agent runs its liar detector (estimation/liars.py; moving traffic ignores it)
+    isolate: bool | None = None  # every agent runs its liar detector (None: in lockstep; moving traffic ignores it)
     fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
 
 

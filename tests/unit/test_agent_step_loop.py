@@ -263,3 +263,29 @@ def test_status_reports_the_counters_and_presence(agent):
     st = h.core.status()
     assert st["step"] == 1 and st["ready"] and st["world_seen"] and st["received"] == 3
     assert st["mode"] == "lockstep" and st["heard_last"] == ["a", "b", "d"] and st["gate_flags"] == {}
+
+
+@pytest.mark.parametrize("mode,deadline_ms,want", [("lockstep", 0.0, True), ("realtime", 50.0, False)])
+def test_an_agent_left_to_the_default_runs_the_liar_detector_in_lockstep_only(load, mode, deadline_ms, want):
+    """A hand-started agent without --isolate/--no-isolate (setup ``isolate=None``) learns the run's clock from
+    its first tick: the detector in lockstep, none in realtime (its forecast follows the fault state's
+    deliveries, not the clock's misses: measured, paper-fig1 realtime under load named honest AVs at the step
+    of a miss).  An explicit choice is kept either way."""
+    import dataclasses
+
+    from itsobs_mesh.design import default_design
+    from itsobs_mesh.runtime.agent.setup import AgentSetup
+
+    scn = load("paper-fig1")
+    params = default_design(scn).params(scn, liars=True)
+    for isolate, expect in ((None, want), (True, True)):
+        h = Harness(scn, "c")
+        setup = dataclasses.replace(AgentSetup.from_scenario(scn, params), isolate=isolate)
+        h.core = type(h.core)(setup, "c", h.keys, h.core.timeline, h.core.config, h.now)
+        h.core.prepare()
+        for av in scn.av_ids:
+            h.core.on_alive("av", av, True, -1.0)
+        h.core.on_alive("world", "world", True, -1.0)
+        h.poll()
+        h.tick(1, deadline_ms=deadline_ms)
+        assert h.core.mode == mode and h.core.avstep.isolate is expect, (isolate, mode)

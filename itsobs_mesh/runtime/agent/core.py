@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import enum
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -280,7 +280,7 @@ class AgentCore:
         self.out_nbrs = tuple(self.ids[j] for j in range(params.n) if j != self.i and params.hears[j, self.i])
         self.dim = params.dim
         rule = DEFAULT_RULE if getattr(setup, "fallback", False) else None  # (estimation/fallback.py)
-        isolate, rows = getattr(setup, "isolate", True), getattr(setup, "forecast_rows", None)
+        isolate, rows = getattr(setup, "isolate", True) is not False, getattr(setup, "forecast_rows", None)
         # the launcher's nominal forecast rows, where it wrote them: this process need not run the recursion
         forecast = nominal_prefix(rows, params, self.i) if isolate and rows else None
         self.avstep = AvStep(params, self.i, isolate=isolate, forecast=forecast, fallback=rule)
@@ -435,6 +435,11 @@ class AgentCore:
         self.lost_world = False
         self.steps_total = r.steps
         self.mode = "realtime" if r.deadline_ms > 0 else "lockstep"
+        if self.mode == "realtime" and getattr(self.setup, "isolate", True) is None and self.avstep.isolate:
+            # a hand-started agent left to the default joins a realtime run: no liar detector, as the launcher's
+            # own agents there (its forecast follows the fault state's deliveries, not the clock's misses)
+            self.avstep = replace(self.avstep, isolate=False)
+            self.avstep.restart()
         self._step = _Step(r, now, self.fresh)
         if r.fault_seq > max(self.timeline.seq, self._fault_given_up):
             self._step.fault_deadline = now + FAULT_WAIT_S

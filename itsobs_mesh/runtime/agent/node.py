@@ -232,7 +232,7 @@ def run_agent(
             if scenario.traffic.kind == "sumo":
                 setup = TrafficSetup.from_scenario(scenario)
             else:
-                params = load_params(scenario, options.design, liars=options.isolate)
+                params = load_params(scenario, options.design, liars=options.isolate is not False)
                 setup = replace(
                     AgentSetup.from_scenario(scenario, params), isolate=options.isolate, fallback=options.fallback
                 )

@@ -51,7 +51,7 @@ class AgentSetup:
     params: ObserverParams = field(repr=False)
     sensors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
     initial: np.ndarray | None = field(default=None, repr=False)  # x̂_{0|0}: sim/world.py initial_estimate
-    isolate: bool = True  # run the liar detector (estimation/liars.py; on by default, as in simulate)
+    isolate: bool | None = True  # run the liar detector (estimation/liars.py); None: unless the run is realtime
     fallback: bool = False  # run alone while it hears too little (estimation/fallback.py; opt-in, as in simulate)
     # the launcher's nominal forecast rows (.npz, liars.nominal_rows), or None: each agent computes its own
     forecast_rows: str | None = None
@@ -142,7 +142,8 @@ class AgentOptions:
     tamper : tuple[int, float] | None
         Experiments: (from step, offset) — publish estimate + offset, a compromised vehicle.
     isolate : bool
-        Run the liar detector (on by default; ``--no-isolate``; a launcher-started agent takes its setup's).
+        Run the liar detector (None, the default: unless the run is realtime; ``--no-isolate``, ``--isolate``; a
+        launcher-started agent takes its setup's).
     fallback : bool
         Run alone while it hears too little (``--fallback``, ``estimation/fallback.py``; likewise).
     """
@@ -161,7 +162,7 @@ class AgentOptions:
     join_timeout: float = 120.0
     world_timeout: float = WORLD_TIMEOUT_S
     tamper: tuple[int, float] | None = None
-    isolate: bool = True
+    isolate: bool | None = None
     fallback: bool = False
 
     def __post_init__(self) -> None:
