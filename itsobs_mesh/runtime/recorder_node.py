@@ -81,6 +81,17 @@ class Counters:
     events: int = 0
 
 
+def queueing_callback(inbox: deque, wake: threading.Event, what: str):
+    """A subscriber callback for a recorder: Zenoh's thread only queues ``(what, key, payload)`` on ``inbox``
+    and sets ``wake``; the recorder's main thread decodes and writes (both recorder processes use it)."""
+
+    def cb(sample) -> None:
+        inbox.append((what, str(sample.key_expr), sample.payload.to_bytes()))
+        wake.set()
+
+    return cb
+
+
 @dataclass
 class _Pending:
     truth: np.ndarray | None = None
@@ -355,11 +366,7 @@ class RecorderProcess:
 
     # Zenoh threads: enqueue only ----------------------------------------------
     def _enqueue(self, what: str):
-        def cb(sample) -> None:
-            self.inbox.append((what, str(sample.key_expr), sample.payload.to_bytes()))
-            self.wake.set()
-
-        return cb
+        return queueing_callback(self.inbox, self.wake, what)
 
     def _on_alive_cb(self, role: str, ident: str, alive: bool) -> None:
         self.inbox.append(("alive", role, (ident, alive)))

@@ -26,6 +26,7 @@ import numpy as np
 
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.keys import Keys
+from itsobs_mesh.runtime.recorder_node import queueing_callback
 from itsobs_mesh.scenario import Scenario
 
 log = logging.getLogger("itsobs_mesh.recorder")
@@ -78,11 +79,7 @@ class TrafficRecorderProcess:
         self._m = scenario.motion_model().m
 
     def _enqueue(self, what: str):
-        def cb(sample) -> None:
-            self.inbox.append((what, str(sample.key_expr), sample.payload.to_bytes()))
-            self.wake.set()
-
-        return cb
+        return queueing_callback(self.inbox, self.wake, what)
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
         if role == "world":
