@@ -112,38 +112,20 @@ def cost(names, steps_of: dict, reps: int) -> None:
 
 
 def realtime_cost(names: list[str], steps: int) -> None:
-    import os
-    import threading
+    from child_cpu import ChildCpu
 
     from itsobs_mesh.runtime.launcher import run_scenario
 
-    tick = os.sysconf("SC_CLK_TCK")
     for name in names:
         path = ROOT / "deploy" / "scenarios" / f"{name}.toml"
         rows = {}
         for isolate in (True, False):
-            cpu: dict[str, float] = {}
-            first: dict[str, float] = {}
-
-            def sample(pids: dict, cpu=cpu) -> None:
-                while pids:
-                    for who, pid in list(pids.items()):
-                        try:
-                            f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                            cpu[who] = (int(f[11]) + int(f[12])) / tick
-                        except (OSError, IndexError, ValueError):
-                            pids.pop(who)
-                    time.sleep(0.1)
-
-            def ready(info: dict, cpu=cpu, first=first) -> None:  # CPU spent joining is not the steps'
-                pids = {k: v for k, v in info["pids"].items() if k.startswith("av-")}
-                threading.Thread(target=sample, args=(pids,), daemon=True).start()
-                time.sleep(0.3)
-                first.update(cpu)
-
-            res = run_scenario(path, mode="realtime", steps=steps, isolate=isolate, on_ready=ready, join_timeout=120)
+            agents_cpu = ChildCpu(keep=lambda child: child.startswith("av-"))  # CPU spent joining is not the steps'
+            res = run_scenario(
+                path, mode="realtime", steps=steps, isolate=isolate, on_ready=agents_cpu.ready, join_timeout=120
+            )
             d = res.summary
-            agents = sum(v - first.get(k, 0.0) for k, v in cpu.items())
+            agents = agents_cpu.total()
             rows[isolate] = (1000 * agents / max(d["steps"], 1), d["steps"] / d["wall_s"], d["world_overruns"], d)
         on, off = rows[True], rows[False]
         print(

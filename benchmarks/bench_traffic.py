@@ -111,32 +111,18 @@ def speed(steps: int | None) -> None:
 
 
 def realtime(steps: int | None) -> None:
-    import threading
+    from child_cpu import ChildCpu
 
     from itsobs_mesh.runtime.launcher import run_scenario
 
     path = SCENARIOS / FILES["dense"]
     s = load_scenario(path)
     n = steps or s.steps
-    cpu: dict[str, float] = {}
+    children = ChildCpu()
     first: dict[str, float] = {}
-    tick = os.sysconf("SC_CLK_TCK")
-
-    def sample(pids: dict) -> None:  # each child's utime + stime, until it is gone
-        while pids:
-            for name, pid in list(pids.items()):
-                try:
-                    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                    cpu[name] = (int(f[11]) + int(f[12])) / tick
-                except (OSError, IndexError, ValueError):
-                    pids.pop(name)
-            time.sleep(0.1)
 
     def ready(info: dict) -> None:  # the clock starts now: CPU spent joining is not the step's
-        pids = {k: v for k, v in info["pids"].items() if k == "world" or k.startswith("av-")}
-        threading.Thread(target=sample, args=(pids,), daemon=True).start()
-        time.sleep(0.3)
-        first.update(cpu)
+        children.ready(info)
         first["launcher"] = time.process_time()  # this process: the launcher and its Zenoh router
 
     res = run_scenario(path, mode="realtime", steps=n, join_timeout=120, run_timeout=300 + 3 * n * s.dt, on_ready=ready)
@@ -144,8 +130,8 @@ def realtime(steps: int | None) -> None:
     d = res.summary
     misses = sum(r.get("deadline_misses") or 0 for r in d["per_av"].values())
     delivered = sum(r.get("received") or 0 for r in d["per_av"].values()) + misses
-    world = cpu.get("world", 0.0) - first.get("world", 0.0)
-    agents = sum(v - first.get(k, 0.0) for k, v in cpu.items() if k.startswith("av-"))
+    world = children.spent("world")
+    agents = children.total() - world
     print(
         f"\n== realtime: run {s.name} --mode realtime, {d['steps']} steps at {1 / s.dt:.0f} Hz, {len(s.av_ids)} AV processes"
     )
