@@ -137,8 +137,8 @@ def realtime(steps: int | None) -> None:
     )
     print(
         f"   world overruns (ticks late by > dt/2): {d['world_overruns']} of {d['steps']} "
-        f"({100 * d['world_overruns'] / max(d['steps'], 1):.1f} %); held {d['steps'] / d['wall_s']:.1f} Hz = "
-        f"{d['steps'] / d['wall_s'] * s.dt:.2f}× 20 Hz; fan-out max {d['world_fanout_max_ms']:.1f} ms"
+        f"({100 * d['world_overruns'] / max(d['steps'], 1):.1f} %); its clock held {d['ticks_per_s']:.1f} Hz = "
+        f"{d['ticks_per_s'] * s.dt:.2f}× 20 Hz (first tick to last); fan-out max {d['world_fanout_max_ms']:.1f} ms"
     )
     print(
         f"   AV deadline misses: {misses} of {delivered} deliveries ({100 * misses / max(delivered, 1):.1f} %); "
@@ -221,12 +221,19 @@ def agent(steps: int | None) -> None:
     for _ in range(2000):
         codec.decode_belief_message(payload, sender=senders[0], hdvs=N, m=m, p=p)
     decode = (time.process_time() - t0) / 2000
+    t0 = time.process_time()
+    for _ in range(200):  # what the agent does of a step's 12 messages: each envelope, then the numbers at once
+        codec.decode_belief_batch(
+            [codec.decode_belief_envelope(x, sender=j, hdvs=N, m=m, p=p) for j, x in zip(senders, msgs[0])]
+        )
+    batch = (time.process_time() - t0) / 200
     budget = 2 * s.dt / (len(ids) + 2)
     print(f"\n== one {s.name} agent's protocol machine, no Zenoh ({n} steps, 12 senders a step)")
     print(
         f"   CPU per step {1000 * per_step:.3f} ms = {per_step / budget:.2f}× its share of two cores at 20 Hz "
-        f"({1000 * budget:.2f} ms); decoding one BeliefMessage ({len(payload)} bytes) {1e6 * decode:.1f} µs, "
-        f"12 of them {12 * decode / per_step:.0%} of the step"
+        f"({1000 * budget:.2f} ms); decoding a step's 12 BeliefMessages ({len(payload)} bytes each) "
+        f"{1e6 * batch:.0f} µs = {batch / per_step:.0%} of the step (one alone, envelope and numbers: "
+        f"{1e6 * decode:.1f} µs)"
     )
 
 

@@ -74,6 +74,14 @@ def add_run(sub) -> None:
     p.add_argument(
         "--join-timeout", type=float, default=60.0, metavar="S", help="seconds for every process to join (default 60)"
     )
+    p.add_argument(
+        "--agent-nice",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the spawned agents lower their CPU priority by N (0-19; default 10 in realtime, 0 in lockstep): "
+        "on a busy host an agent misses deadlines (counted) rather than the world sending late ticks",
+    )
     add_json(p)
     add_isolate(p)
     add_fallback(p)
@@ -122,6 +130,7 @@ def run_run(args) -> int:
         quiet_zenoh=args.json,
         isolate=args.isolate,
         fallback=args.fallback is not False and scenario.traffic.kind != "sumo",  # on unless --no-fallback
+        agent_nice=args.agent_nice,
     )
     n = len(scenario.av_ids)
     with progress_for(args, f"run {scenario.name}") as bar:
@@ -248,6 +257,14 @@ def add_agent(sub) -> None:
     p.add_argument("--launcher", default=None, help=argparse.SUPPRESS)  # exit when this launcher's token goes
     p.add_argument("--rejoin", action="store_true", help=argparse.SUPPRESS)  # launcher's restart of a running AV
     p.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        metavar="N",
+        help="lower this agent's CPU priority by N (1-19; its threads and its autogroup) before it starts: "
+        "`run --mode realtime` does so (--agent-nice) to keep the world's clock on time on a busy host",
+    )
+    p.add_argument(
         "--stall-timeout",
         type=float,
         default=10.0,
@@ -285,6 +302,7 @@ def add_agent(sub) -> None:
 def run_agent_command(args) -> int:
     from itsobs_mesh.runtime.agent.node import run_agent
     from itsobs_mesh.runtime.agent.setup import WORLD_TIMEOUT_S, AgentOptions
+    from itsobs_mesh.runtime.process import lower_priority
 
     try:
         tamper = None if args.tamper is None else (int(args.tamper[0]), float(args.tamper[1]))
@@ -306,9 +324,12 @@ def run_agent_command(args) -> int:
             isolate=args.isolate,
             fallback=args.fallback is not False,  # on unless --no-fallback (a traffic agent has none)
         )
+        why_not = lower_priority(args.nice) if args.nice else None
     except ValueError as exc:
         print(f"itsobs-mesh agent {args.av_id}: error: {exc}", file=sys.stderr)
         return 2
+    if why_not:
+        print(f"itsobs-mesh agent {args.av_id}: --nice {args.nice} not applied: {why_not}", file=sys.stderr)
     return run_agent(options, on_joined=_print_agent_joined, on_finished=_print_agent_summary)
 
 

@@ -120,14 +120,22 @@ def fuse(own: Belief, heard: Sequence[Belief]) -> tuple[np.ndarray, np.ndarray, 
     """Step 1: fast covariance intersection of the beliefs that know each HDV (own if none does).
 
     Of each belief it reads ``info``, ``vec``, ``known`` and ``trace`` only (a decoded wire message of a
-    neighbour, ``codec.BeliefMessage``, carries exactly these).
+    neighbour, ``codec.BeliefMessage``, carries exactly these).  ``heard`` may also be such arrays of
+    every neighbour stacked already (an object with ``stacked`` = (info, vec, known, trace), as
+    ``codec.BeliefBatch``): the same numbers, the same result bit for bit, without a copy per neighbour.
 
     Returns the fused (Ω̄, q̄) and which HDVs some source knows."""
-    sources = [own, *heard]
-    info = np.array([b.info for b in sources])  # (s, N, m, m)
-    vec = np.array([b.vec for b in sources])  # (s, N, m)
-    known = np.array([b.known for b in sources])  # (s, N)
-    tr = np.array([b.trace for b in sources])
+    stacked = getattr(heard, "stacked", None)
+    if stacked is not None:
+        info, vec, known, tr = (
+            np.concatenate([x[None], y]) for x, y in zip((own.info, own.vec, own.known, own.trace), stacked)
+        )
+    else:
+        sources = [own, *heard]
+        info = np.array([b.info for b in sources])  # (s, N, m, m)
+        vec = np.array([b.vec for b in sources])  # (s, N, m)
+        known = np.array([b.known for b in sources])  # (s, N)
+        tr = np.array([b.trace for b in sources])
     w = np.where(known, 1.0 / np.where(known, tr, 1.0), 0.0)
     nobody = ~known.any(axis=0)
     w[0, nobody] = 1.0  # an HDV nobody knows yet: keep the AV's own (weak) belief
@@ -168,7 +176,7 @@ def ci_diffusion_step(
     model: FilterModel, own: Belief, heard: Sequence[Belief], readings: np.ndarray, sigma: np.ndarray
 ) -> Belief:
     """One AV's step: ``own`` and ``heard`` posteriors of k−1, ``readings`` (r, N, p) of step k it holds."""
-    info, vec, known = fuse(own, heard) if heard else (own.info, own.vec, own.known)
+    info, vec, known = fuse(own, heard) if heard is not None and len(heard) else (own.info, own.vec, own.known)
     info, vec = predict(model, info, vec)
     info, vec, read = add_readings(model, info, vec, readings, sigma)
     b = Belief(info, vec, known | read)

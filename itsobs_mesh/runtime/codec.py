@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -731,30 +732,30 @@ def _bools(obj: dict, name: str, n: int) -> np.ndarray:
     return np.array(x, dtype=bool)
 
 
-def _flags(obj: dict, name: str, n: int) -> np.ndarray:
-    """``n`` booleans travelling as one byte each (0 or 1)."""
-    x = obj[name]
-    if type(x) is not bytes or len(x) != n:
-        raise CodecError(f"{name}: expected {n} bytes of 0/1, got {x!r}"[:200])
-    a = np.frombuffer(x, dtype=np.uint8)
-    if a.max(initial=0) > 1:
-        raise CodecError(f"{name}: expected bytes of 0/1, got {x!r}"[:200])
-    return a.view(bool)
-
-
 _BELIEF_PARTS = ("info", "vec", "trace", "readings", "sigma")
 
 
-def decode_belief_message(
-    payload: bytes, *, sender: str | None = None, hdvs: int | None = None, m: int | None = None, p: int | None = None
-) -> BeliefMessage:
-    """Decode and validate a :class:`BeliefMessage`; ``hdvs``, ``m``, ``p`` the shapes expected (N, state, read).
+@dataclass(frozen=True)
+class BeliefEnvelope:
+    """A :class:`BeliefMessage` whose envelope is checked (:func:`decode_belief_envelope`) and whose numbers
+    are not yet: :func:`decode_belief_batch` checks and unpacks those of many messages at once."""
 
-    Besides the envelope and finiteness: ``info`` positive definite on every block it says it knows
-    (symmetric it is by its layout), ``sigma`` positive where it read, ``trace`` positive where it knows.
-    Every AV decodes each neighbour's message every step, so the checks run on the one packed array with
-    a handful of numpy calls (``encode_belief_message``).
-    """
+    step: int
+    sender: str
+    shape: tuple[int, int, int]  # (N, m, p)
+    blob: bytes = field(repr=False)  # the packed float64 array (``encode_belief_message``)
+    kn: bytes = field(repr=False)
+    rd: bytes = field(repr=False)
+    sent_at: float = 0.0
+    fresh: bool = False
+
+
+def decode_belief_envelope(
+    payload: bytes, *, sender: str | None = None, hdvs: int | None = None, m: int | None = None, p: int | None = None
+) -> BeliefEnvelope:
+    """Decode and check everything of a :class:`BeliefMessage` but its numbers (``hdvs``, ``m``, ``p`` the
+    shapes expected: N, state, readings): the msgpack envelope, step, sender, shape, the array's and the
+    flags' lengths, the clock stamp and ``fresh``."""
     o = _unpack(payload, "ci", _BELIEF_FIELDS)
     step = _int(o, "k", 0)
     who = _str(o, "s")
@@ -767,44 +768,138 @@ def decode_belief_message(
     for name, want, got in (("HDVs", hdvs, N), ("state size", m, mm), ("readings", p, pp)):
         if want is not None and got != want:
             raise CodecError(f"sh: shape {tuple(sh)} != expected ({hdvs}, {m}, {p}): {name} {got} != {want}")
+    size = 8 * N * (mm * (mm + 1) // 2 + mm + 2 + pp)
+    blob = o["a"]
+    if type(blob) is not bytes or len(blob) != size:
+        got = len(blob) if type(blob) is bytes else type(blob).__name__
+        raise CodecError(f"a: expected {size} bytes for shape {tuple(sh)}, got {got}")
+    for name in ("kn", "rd"):
+        x = o[name]
+        if type(x) is not bytes or len(x) != N:
+            raise CodecError(f"{name}: expected {N} bytes of 0/1, got {x!r}"[:200])
+    fresh = o["fr"]
+    if type(fresh) is not bool:
+        raise CodecError(f"fr: expected true or false, got {fresh!r}")
+    return BeliefEnvelope(step, who, (N, mm, pp), blob, o["kn"], o["rd"], _float(o, "at"), fresh)
+
+
+@dataclass(frozen=True)
+class BeliefBatch:
+    """The checked numbers of n :class:`BeliefMessage` of one shape, stacked (first axis: the message).
+
+    ``info`` (n, N, m, m), ``vec`` (n, N, m), ``known`` (n, N), ``trace`` (n, N, NaN where unknown),
+    ``readings`` (n, N, p, NaN where absent), ``sigma`` (n, N): what fusion reads of the senders'
+    beliefs, without a copy per message (``estimation/ci_diffusion.fuse`` takes :attr:`stacked`)."""
+
+    envelopes: tuple[BeliefEnvelope, ...]
+    info: np.ndarray = field(repr=False)
+    vec: np.ndarray = field(repr=False)
+    known: np.ndarray = field(repr=False)
+    trace: np.ndarray = field(repr=False)
+    readings: np.ndarray = field(repr=False)
+    sigma: np.ndarray = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.envelopes)
+
+    @property
+    def stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(info, vec, known, trace) of every message."""
+        return self.info, self.vec, self.known, self.trace
+
+    def message(self, i: int) -> BeliefMessage:
+        e = self.envelopes[i]
+        return BeliefMessage(
+            e.step,
+            e.sender,
+            self.info[i],
+            self.vec[i],
+            self.known[i],
+            self.readings[i],
+            self.sigma[i],
+            e.sent_at,
+            self.trace[i],
+            e.fresh,
+        )
+
+
+def _belief_numbers(envelopes: Sequence[BeliefEnvelope]) -> BeliefBatch:
+    """The numbers of ``envelopes`` (one shape) checked together: finite, flags 0/1, ``info`` positive
+    definite on every block a message says it knows (symmetric it is by its layout), ``trace`` positive
+    there, ``sigma`` positive where it read.  CodecError names the first part that fails (of any message)."""
+    n = len(envelopes)
+    N, mm, pp = envelopes[0].shape
     T = mm * (mm + 1) // 2
     i1 = N * T
     i2 = i1 + N * mm
     i3 = i2 + N
     i4 = i3 + N * pp
-    blob = o["a"]
-    if type(blob) is not bytes or len(blob) != 8 * (i4 + N):
-        got = len(blob) if type(blob) is bytes else type(blob).__name__
-        raise CodecError(f"a: expected {8 * (i4 + N)} bytes for shape {tuple(sh)}, got {got}")
-    a = np.frombuffer(blob, dtype=_F8)
+    a = np.frombuffer(b"".join(e.blob for e in envelopes), dtype=_F8).reshape(n, i4 + N)
     if not math.isfinite(a.sum()) and not np.isfinite(a).all():  # the sum overflows only near 1e308
-        parts = np.split(a, (i1, i2, i3, i4))
-        bad = next(n for n, part in zip(_BELIEF_PARTS, parts) if not np.isfinite(part).all())
+        parts = np.split(a, (i1, i2, i3, i4), axis=1)
+        bad = next(name for name, part in zip(_BELIEF_PARTS, parts) if not np.isfinite(part).all())
         raise CodecError(f"{bad}: contains NaN or Inf")
-    known = _flags(o, "kn", N)
-    read = _flags(o, "rd", N)
-    info = a[:i1].reshape(N, T)[:, _triangle(mm)[1]].reshape(N, mm, mm)
-    vec = a[i1:i2].reshape(N, mm)
-    trace = a[i2:i3]
-    y = a[i3:i4].reshape(N, pp)
-    sigma = a[i4:]
+    flags = np.frombuffer(b"".join(e.kn + e.rd for e in envelopes), dtype=np.uint8).reshape(n, 2, N)
+    if flags.max(initial=0) > 1:
+        which = "kn" if flags[:, 0].max(initial=0) > 1 else "rd"
+        raise CodecError(f"{which}: expected bytes of 0/1")
+    flags = flags.view(bool)
+    known, read = flags[:, 0], flags[:, 1]
+    info = a[:, :i1].reshape(n, N, T)[:, :, _triangle(mm)[1]].reshape(n, N, mm, mm)
+    trace = a[:, i2:i3]
+    sigma = a[:, i4:]
     if known.any():
-        blocks, tr = (info, trace) if known.all() else (info[known], trace[known])  # all: no masked copies
+        whole = known.all()  # the common case: no masked copies
         try:
-            np.linalg.cholesky(blocks)
+            np.linalg.cholesky(info if whole else info[known])
         except np.linalg.LinAlgError:
             raise CodecError("info: not positive definite on a block it says it knows") from None
-        if tr.min() <= 0:
+        if (trace if whole else trace[known]).min() <= 0:
             raise CodecError("trace: must be > 0 on every block it says it knows")
     if read.any() and sigma[read].min() <= 0:
         raise CodecError("sigma: must be > 0 where a reading is sent")
-    fresh = o["fr"]
-    if type(fresh) is not bool:
-        raise CodecError(f"fr: expected true or false, got {fresh!r}")
-    readings = np.where(read[:, None], y, np.nan)
-    return BeliefMessage(
-        step, who, info, vec, known, readings, sigma, _float(o, "at"), np.where(known, trace, np.nan), fresh
+    y = a[:, i3:i4].reshape(n, N, pp)
+    return BeliefBatch(
+        tuple(envelopes),
+        info,
+        a[:, i1:i2].reshape(n, N, mm),
+        known,
+        np.where(known, trace, np.nan),
+        np.where(read[..., None], y, np.nan),
+        sigma,
     )
+
+
+def decode_belief_batch(envelopes: Sequence[BeliefEnvelope]) -> tuple[BeliefBatch | None, dict[int, str]]:
+    """The numbers of many checked envelopes of one shape (:func:`decode_belief_envelope`), checked in a
+    handful of numpy calls for all of them: the batch of those that pass (None if none does) and, for
+    each one that does not (by its index), what is wrong with it.  An AV decodes ~12 neighbours' messages
+    a step (docs/decisions/traffic-runtime.md)."""
+    if not envelopes:
+        return None, {}
+    try:
+        return _belief_numbers(envelopes), {}
+    except CodecError:
+        if len(envelopes) == 1:
+            raise
+    good, errors = [], {}
+    for i, e in enumerate(envelopes):  # which ones: each on its own
+        try:
+            _belief_numbers([e])
+            good.append(e)
+        except CodecError as exc:
+            errors[i] = str(exc)
+    return (_belief_numbers(good) if good else None), errors
+
+
+def decode_belief_message(
+    payload: bytes, *, sender: str | None = None, hdvs: int | None = None, m: int | None = None, p: int | None = None
+) -> BeliefMessage:
+    """Decode and validate a :class:`BeliefMessage`; ``hdvs``, ``m``, ``p`` the shapes expected (N, state, read):
+    its envelope (:func:`decode_belief_envelope`), then its numbers (:func:`decode_belief_batch`)."""
+    e = decode_belief_envelope(payload, sender=sender, hdvs=hdvs, m=m, p=p)
+    batch, _ = decode_belief_batch([e])
+    return batch.message(0)
 
 
 # TrafficSnapshot (moving traffic, for the recorder) -------------------------------------

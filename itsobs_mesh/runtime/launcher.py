@@ -75,6 +75,10 @@ from itsobs_mesh.scenario import Scenario, load_scenario
 
 MODES = ("lockstep", "realtime")
 TOPOLOGIES = ("mesh", "router")
+# A realtime run's agents lower their CPU priority by this much (``process.lower_priority``; ``--agent-nice``):
+# on a host with less CPU than the AVs want, an agent misses deadlines instead of the world sending late
+# ticks (docs/decisions/traffic-runtime.md).
+REALTIME_AGENT_NICE = 10
 
 
 class RunError(RuntimeError):
@@ -274,6 +278,7 @@ def run_scenario(
     world_args: Sequence[str] = (),
     isolate: bool | None = None,
     fallback: bool = False,
+    agent_nice: int | None = None,
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
 
@@ -292,6 +297,9 @@ def run_scenario(
     moving traffic has none and ignores it).
     ``fallback``: every agent runs alone while it hears too little (``estimation/fallback.py``, its
     ``DEFAULT_RULE``; opt-in: ``--fallback``).
+    ``agent_nice``: the agents it spawns lower their CPU priority by this much (``process.lower_priority``;
+    None, the default: :data:`REALTIME_AGENT_NICE` in a realtime run, 0 in a lockstep one, whose clock
+    waits for everyone anyway).
     """
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -316,6 +324,7 @@ def run_scenario(
         world_args=tuple(world_args),
         isolate=isolate,
         fallback=fallback,
+        agent_nice=agent_nice,
     )
     return _Run(options, progress=progress, on_started=on_started, on_ready=on_ready).run()
 
@@ -342,6 +351,7 @@ class _RunSpec:
     world_args: tuple[str, ...]
     isolate: bool | None = None  # every agent runs its liar detector (None: in lockstep; moving traffic ignores it)
     fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
+    agent_nice: int | None = None  # the agents lower their CPU priority by this (None: by mode)
 
 
 class _Run:
@@ -356,6 +366,10 @@ class _Run:
     def __init__(self, spec: _RunSpec, *, progress, on_started, on_ready) -> None:
         if spec.isolate is None:  # the default: the liar detector in lockstep, not in realtime (REALTIME_ISOLATE)
             spec = replace(spec, isolate=spec.mode != "realtime")
+        if spec.agent_nice is None:
+            spec = replace(spec, agent_nice=REALTIME_AGENT_NICE if spec.mode == "realtime" else 0)
+        if not isinstance(spec.agent_nice, int) or not 0 <= spec.agent_nice <= 19:
+            raise ValueError(f"--agent-nice {spec.agent_nice!r}: expected an integer in 0..19")
         self.spec = spec
         self.on_progress = progress
         self.on_started = on_started
@@ -606,6 +620,7 @@ class _Run:
                 str(s.stall_timeout),
                 "--join-timeout",
                 str(s.join_timeout + 30.0),
+                *(["--nice", str(s.agent_nice)] if s.agent_nice else []),
                 *self.common,
                 *self._net_args(i),
             ]
@@ -954,6 +969,7 @@ class RunOptions:
     quiet_zenoh: bool = False  # Zenoh logs to stdout: keep a JSON report there parseable
     isolate: bool | None = None  # every agent runs its liar detector (None: in lockstep; moving traffic ignores it)
     fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
+    agent_nice: int | None = None  # the agents lower their CPU priority by this (None: by mode, run_scenario)
 
 
 def launch(
@@ -1002,6 +1018,7 @@ def launch(
             extra=extra,
             isolate=o.isolate,
             fallback=o.fallback,
+            agent_nice=o.agent_nice,
         )
     finally:
         signal.signal(signal.SIGTERM, old)

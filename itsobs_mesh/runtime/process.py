@@ -1,4 +1,5 @@
-"""What every runtime process (agent, world, recorder) sets up the same way: logging, signals, the GC.
+"""What every runtime process (agent, world, recorder) sets up the same way: logging, signals, the GC,
+and (an agent of a realtime run on one host) a lower scheduling priority than the world's clock.
 
 Also the one grace period of a run's owners: a process whose owner's liveliness token (the launcher's,
 or the world's after the last step) went away leaves only if it stays away ``OWNER_GRACE_S``.
@@ -47,3 +48,35 @@ def install_signal_handlers(stop: threading.Event, on_stop: Callable[[], None] |
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, handler)
+
+
+def lower_priority(nice: int) -> str | None:
+    """Lower this process's CPU priority by ``nice`` (1–19) before it starts any thread, so that every
+    thread inherits it; None if it did, else why not (the process runs on, at its priority).
+
+    Two settings, because on Linux a thread's nice value counts only against the threads of its own
+    *autogroup* (``sched(7)``; one per session, and every runtime process is spawned in a session of
+    its own): ``os.nice`` for the threads, and ``/proc/self/autogroup`` for the group, where the kernel
+    has it.  An unprivileged process may lower its own priority, never raise it.
+
+    Why an agent does it in a realtime run on one host (docs/decisions/traffic-runtime.md): the world is
+    the run's clock, and when the host has less CPU than the AVs want, an agent that waits for the CPU
+    misses a deadline (counted, reported) while a world that waits sends every AV its tick late.
+    Measured, realtime dense-32, 400 steps: ticks late 397 of 400 with every process at nice 0; with the
+    agents' threads at nice 10 but not their autogroups, still 396; with both, 50."""
+    if not isinstance(nice, int) or not 1 <= nice <= 19:
+        raise ValueError(f"--nice {nice!r}: expected an integer in 1..19")
+    try:
+        os.nice(nice)
+    except OSError as exc:
+        return f"os.nice({nice}): {exc}"
+    group = "/proc/self/autogroup"
+    if os.path.exists(group):
+        try:
+            with open(group) as f:  # "/autogroup-123 nice 0"
+                now = int(f.read().split()[-1])
+            with open(group, "w") as f:
+                f.write(str(min(19, now + nice)))
+        except (OSError, ValueError, IndexError) as exc:
+            return f"{group}: {exc}"
+    return None

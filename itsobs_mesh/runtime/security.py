@@ -82,11 +82,29 @@ class SecurityConfigError(ValueError):
 # ----------------------------------------------------------------------------- plain configs
 
 
+# A link's queue for data messages, in batches of up to 64 kB (Zenoh's default is 2).  A step's messages
+# come in bursts (32 AVs' 4 kB posteriors to the world at once on dense-32); with 2 batches and shared
+# memory off, a router dropped some of them (Zenoh's congestion control for puts is "drop" after 1 ms):
+# a lockstep dense-32 run stalled twice in 40 steps, none in 6 runs of 300 with 16.
+DATA_QUEUE_BATCHES = 16
+
+
 def lease_transport(lease_ms: int = LEASE_MS) -> dict[str, Any]:
-    """The ``transport`` section that sets the link lease (and keep-alive ratio)."""
+    """The ``transport`` section of every itsobs node: the link lease (and keep-alive ratio), the data
+    queue (:data:`DATA_QUEUE_BATCHES`) and Zenoh's shared memory off.
+
+    Shared memory: Zenoh 1.x copies every put above 3 kB into a shared-memory pool when both ends are
+    on one host (``transport_optimization``), and on this host that cost more than it saved — an
+    AV's 4 kB message is copied either way, and the receiving side maps and confirms the buffers
+    (page faults, mmap/munmap and a watchdog thread per process in a profile).  Measured, lockstep
+    dense-32, 300 steps, alternating runs: agents' CPU 116.3 and 107.7 ms per step with it, 102.7 and
+    99.0 without (docs/decisions/traffic-runtime.md)."""
     if not isinstance(lease_ms, int) or lease_ms < 100:
         raise SecurityConfigError(f"lease_ms: {lease_ms!r} must be an integer >= 100 (milliseconds)")
-    return {"link": {"tx": {"lease": lease_ms, "keep_alive": KEEP_ALIVE}}}
+    return {
+        "link": {"tx": {"lease": lease_ms, "keep_alive": KEEP_ALIVE, "queue": {"size": {"data": DATA_QUEUE_BATCHES}}}},
+        "shared_memory": {"enabled": False},
+    }
 
 
 def reconnect_settings(connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> dict[str, Any]:

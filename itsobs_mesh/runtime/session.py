@@ -28,9 +28,7 @@ from typing import Any
 import zenoh
 
 from itsobs_mesh.runtime.keys import Keys
-
-LEASE_MS = 1000
-KEEP_ALIVE = 4
+from itsobs_mesh.runtime.security import LEASE_MS, lease_transport
 
 # Zenoh's thread pools (its ZENOH_RUNTIME variable, RON syntax), chosen by the session's mode; Zenoh's
 # defaults are two receiving workers, one sending, one accepting.  A client (agents, world, recorder:
@@ -81,7 +79,7 @@ def default_config(listen: Sequence[str] = (), connect: Sequence[str] = (), mode
             "retry": {"period_init_ms": 20, "period_max_ms": 500, "period_increase_factor": 1.5},
         },
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tx": {"lease": LEASE_MS, "keep_alive": KEEP_ALIVE}}},
+        "transport": lease_transport(LEASE_MS),
     }
 
 

@@ -25,11 +25,11 @@ fault's event, so the run's events say where each fault took effect (docs/design
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import numpy as np
 
-from itsobs_mesh.estimation.ci_diffusion import Belief
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.agent.traffic import TrafficSetup
 from itsobs_mesh.runtime.fault_view import ArcFaults, is_fault_control
@@ -69,6 +69,8 @@ class TrafficWorldProcess(WorldProcess):
         # with a recorder in the run: each step's world and vehicles, until its snapshot is sent
         self._frames: dict[int, tuple[WorldStep, tuple]] = {}
         self._truth_pub = None
+        self._unscored: list[tuple[int, int, codec.BeliefMessage]] = []  # (AV, step, message) not yet scored
+        self._score_lock = threading.Lock()
 
     def close(self) -> None:
         self.tw.close()
@@ -79,6 +81,8 @@ class TrafficWorldProcess(WorldProcess):
         return codec.decode_belief_message(payload, sender=av, hdvs=N, m=m, p=p)
 
     def _record(self, key: str, leaf: str, payload: bytes) -> None:
+        """Decoded (and so checked) on arrival; scored later, in batches, by :meth:`_flush_scores`: on Zenoh's
+        thread the score of 32 messages a step held the GIL against the tick fan-out."""
         got = self._admit(key, leaf, payload)
         if got is None:
             return
@@ -93,36 +97,58 @@ class TrafficWorldProcess(WorldProcess):
                 return
             if again:
                 return  # a final is scored once
-            self._score(i, s - 1, b)
+            with self.cond:
+                self._unscored.append((i, s - 1, b))
+            self._flush_scores()
             with self.cond:  # scored before it counts as in: the last snapshots follow the finals
                 self.finals.add(av)
                 self.cond.notify_all()
             return
-        self._score(i, s - 1, b)
         with self.cond:
+            self._unscored.append((i, s - 1, b))
             self._count_in(av, s)
 
-    def _score(self, i: int, k: int, b: codec.BeliefMessage) -> None:
-        """AV i's posterior of step k, if it took step k: position errors, estimates and NEES (simulate's
-        ``traffic/simulate._score``)."""
-        if k < 1 or b.fresh or not self.active[k, i] or self.silenced[k + 1, i]:
+    def _flush_scores(self) -> None:
+        """Score every posterior received since the last call (:meth:`_score`), whichever thread calls."""
+        with self._score_lock:
+            with self.cond:
+                batch, self._unscored = self._unscored, []
+            if batch:
+                self._score(batch)
+
+    def _score(self, batch: list[tuple[int, int, codec.BeliefMessage]]) -> None:
+        """AV i's posterior of step k, for each (i, k, message) of ``batch`` of an AV that took step k: position
+        errors, estimates and NEES (simulate's ``traffic/simulate._score``, which a lockstep run equals), every
+        block of the batch in one inverse.  A (k, i) already scored (a message repeated) keeps its first."""
+        seen, rows = set(), []
+        for i, k, b in batch:
+            if k < 1 or b.fresh or not self.active[k, i] or self.silenced[k + 1, i] or (k, i) in seen:
+                continue
+            if np.isfinite(self.err[k, i]).any() or np.isinf(self.err[k, i]).any():
+                continue
+            seen.add((k, i))
+            rows.append((i, k, b))
+        if not rows:
             return
-        if np.isfinite(self.err[k, i]).any() or np.isinf(self.err[k, i]).any():
-            return
-        belief = Belief(b.info, b.vec, b.known)
-        truth, row = self.truth[k], self.present[k]
+        ii = np.array([r[0] for r in rows])
+        kk = np.array([r[1] for r in rows])
+        info = np.stack([r[2].info for r in rows])  # (n, N, m, m), symmetric by the codec's layout
+        vec = np.stack([r[2].vec for r in rows])
+        known = np.stack([r[2].known for r in rows])
+        mean = np.full(vec.shape, np.nan)
+        if known.any():
+            mean[known] = np.einsum("hab,hb->ha", np.linalg.inv(info[known]), vec[known])  # Belief's mean
+        truth, present = self.truth[kk], self.present[kk]
         pos = self.pos_idx
-        d = belief.mean[:, pos] - truth[:, pos]
-        e = np.where(belief.known, np.sqrt((d**2).sum(axis=1)), np.inf)
-        ok = row & belief.known
-        nees = 0.0
-        if ok.any():
-            full = belief.mean[ok] - truth[ok]
-            nees = float((np.einsum("ha,hab,hb->h", full, belief.info[ok], full) / full.shape[1]).sum())
+        d = mean[:, :, pos] - truth[:, :, pos]
+        e = np.where(known, np.sqrt((d**2).sum(axis=2)), np.inf)
+        ok = present & known
+        full = mean[ok] - truth[ok]
+        nees = np.einsum("ha,hab,hb->h", full, info[ok], full) / full.shape[1] if ok.any() else np.zeros(0)
         with self.cond:
-            self.err[k, i] = np.where(row, e, np.nan)
-            self.est[k, i] = np.where(row[:, None], belief.mean[:, pos], np.nan)
-            self.nees_sum += nees
+            self.err[kk, ii] = np.where(present, e, np.nan)
+            self.est[kk, ii] = np.where(present[:, :, None], mean[:, :, pos], np.nan)
+            self.nees_sum += float(nees.sum())
             self.nees_count += int(ok.sum())
 
     # ----------------------------------------------------------------- the clock
@@ -179,25 +205,28 @@ class TrafficWorldProcess(WorldProcess):
             self.fanout_slow.append(k)
         with self.cond:
             self.k = k
+        self._flush_scores()  # after the fan-out, on the clock's thread
         # the lockstep barrier of step k−1 is behind us: every posterior of k−2 has arrived
         self._send_snapshot(k - 2)
 
     def _on_ctl(self, sample) -> None:
-        """As the world's, and the text of every fault control, for the step it takes effect at."""
-        super()._on_ctl(sample)
+        """As the world's, and the text of every fault control, for the step it takes effect at.  The text is
+        kept first: once the world's handler has applied the fault, the next tick may resolve under it, and a
+        fault whose text was not there yet went into neither ``fault_steps`` nor the recording (seen once,
+        under load: a live link-down missing from the recording)."""
         try:
             c = codec.decode_control(sample.payload.to_bytes())
         except codec.CodecError:
-            return  # counted by the world's own handler
-        seq = c.args.get("seq")
-        if not is_fault_control(c) or c.command == CTL_FAULT_STATE or not isinstance(seq, int):
-            return
-        try:
-            text = fault_from_control(codec.Control(c.command, _fault_args(c.args)), self.scenario, 0).describe()
-        except (FaultRequestError, ValueError, TypeError):
-            text = c.command
-        with self.cond:
-            self._fault_text.setdefault(seq, text)
+            c = None  # counted by the world's own handler
+        seq = None if c is None else c.args.get("seq")
+        if c is not None and is_fault_control(c) and c.command != CTL_FAULT_STATE and isinstance(seq, int):
+            try:
+                text = fault_from_control(codec.Control(c.command, _fault_args(c.args)), self.scenario, 0).describe()
+            except (FaultRequestError, ValueError, TypeError):
+                text = c.command
+            with self.cond:
+                self._fault_text.setdefault(seq, text)
+        super()._on_ctl(sample)
 
     def _note_faults_in_force(self, k: int, seq: int) -> tuple[str, ...]:
         """Every fault whose state a tick of step k first resolves under (``fault_steps``): their texts."""
@@ -250,6 +279,7 @@ class TrafficWorldProcess(WorldProcess):
                 if not missing or left <= 0 or self.exit_reason:
                     break
                 self.cond.wait(min(left, 0.1))
+        self._flush_scores()
         for k in sorted(self._frames):  # the last steps' posteriors (the finals) are in
             self._send_snapshot(k)
         self.tw.redundancy()  # κ of every step, deferred off the clock: before the world reports done
@@ -257,6 +287,7 @@ class TrafficWorldProcess(WorldProcess):
     # ----------------------------------------------------------------- reports
     def mse_series(self) -> np.ndarray:
         """Per (step, AV): the mean squared position error over the HDVs it holds an estimate of."""
+        self._flush_scores()
         with np.errstate(invalid="ignore"):
             e = np.where(np.isfinite(self.err), self.err**2, np.nan)
             out = np.full(self.err.shape[:2], np.nan)
@@ -265,6 +296,7 @@ class TrafficWorldProcess(WorldProcess):
         return out
 
     def worst_mse(self) -> float:
+        self._flush_scores()
         with self.cond:
             s = max(min(self.k, max(self.latest.values()) - 1), 0) if not self.done else self.steps
             e = self.err[s]
@@ -272,6 +304,7 @@ class TrafficWorldProcess(WorldProcess):
         return float((finite**2).max()) if finite.size else float("nan")
 
     def result(self) -> dict:
+        self._flush_scores()
         out = super().result()
         sc = self.scenario
         score = Score(self.err, self.nees_sum, self.nees_count)

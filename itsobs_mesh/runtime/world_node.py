@@ -122,6 +122,7 @@ class WorldProcess:
         self.fanout_slow: list[int] = []  # realtime: steps whose fan-out took more than a quarter of dt
         self.stalls = 0
         self.t_start = self.t_end = None
+        self.tick_times: list[float] = []  # when each tick's fan-out ended (monotonic)
         self.done = False
         self.exit_reason = ""
         self.live: Liveliness | None = None
@@ -322,6 +323,10 @@ class WorldProcess:
             "completed": self.done,
             "wall_s": wall,
             "steps_per_s": self.k / wall if wall > 0 else None,
+            # the clock alone: from the first tick to the last (wall_s also holds the start and the finals)
+            "ticks_per_s": (len(self.tick_times) - 1) / (self.tick_times[-1] - self.tick_times[0])
+            if len(self.tick_times) > 1 and self.tick_times[-1] > self.tick_times[0]
+            else None,
             "per_av": per_av,
             "messages_per_step": float(counts.mean()) if counts.size else 0.0,
             "messages_per_step_min": int(counts.min()) if counts.size else 0,
@@ -512,6 +517,7 @@ class WorldProcess:
                 self.faults.apply_due(self.session, k)
             self._publish(nxt, sensor_pubs, truth_pub)
             last_tick = time.monotonic()  # the fan-out's end: its last AV, too, gets CATCH_UP_GAP·dt
+            self.tick_times.append(last_tick)
             if k < self.steps:
                 nxt = self._prepare_step()
             if self.mode == "lockstep":

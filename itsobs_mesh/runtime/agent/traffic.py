@@ -91,8 +91,8 @@ class TrafficAgentCore(AgentCore):
         self._took_step = False  # took any step (or predicted one): its belief is a posterior, not the initial one
         self.active_steps = 0
 
-        def decode(payload: bytes, sender: str) -> codec.BeliefMessage:
-            return codec.decode_belief_message(payload, sender=sender, hdvs=N, m=m, p=p)
+        def decode(payload: bytes, sender: str) -> codec.BeliefEnvelope:  # its numbers: at the step, all at once
+            return codec.decode_belief_envelope(payload, sender=sender, hdvs=N, m=m, p=p)
 
         self.inbox = Inbox(self.me, None, traffic=(N, p), decode=decode, in_order=True)
 
@@ -169,24 +169,27 @@ class TrafficAgentCore(AgentCore):
         used = _Heard()
         unheard = set(st.unheard)
         if t.active:
-            heard = []
+            envelopes = []
             for j in t.senders:  # in scenario order, as simulate stacks them
-                m = st.got.get(j)
-                if m is None:  # not heard in time: awaited and missed, or not awaited (its token went)
+                e = st.got.get(j)
+                if e is None:  # not heard in time: awaited and missed, or not awaited (its token went)
                     if j in unheard:
                         used.missed.append(j)
                     else:
                         used.gone += 1
                     continue
-                heard.append(m)
-                used.heard.append(j)
-            self.belief = ci_diffusion_step(
-                self.fm,
-                self.belief,
-                heard,  # decoded BeliefMessages: what fusion reads of a Belief, tr P as the sender computed it
-                np.stack([t.readings, *(m.readings for m in heard)]),
-                np.stack([t.sigma, *(m.sigma for m in heard)]),
-            )
+                envelopes.append(e)
+            batch, errors = codec.decode_belief_batch(envelopes)  # every sender's numbers checked at once
+            for i, why in errors.items():
+                self._bad(self.inbound_key(envelopes[i].sender), why)
+            used.heard.extend(e.sender for i, e in enumerate(envelopes) if i not in errors)
+            if batch is None:
+                readings, sigma = t.readings[None], t.sigma[None]
+            else:
+                readings = np.concatenate([t.readings[None], batch.readings])
+                sigma = np.concatenate([t.sigma[None], batch.sigma])
+            # the batch: what fusion reads of a Belief (tr P as each sender computed it), stacked
+            self.belief = ci_diffusion_step(self.fm, self.belief, batch, readings, sigma)
             self.active_steps += 1
             self._took_step = True
         self._stepped = t.active
@@ -216,10 +219,8 @@ class TrafficAgentCore(AgentCore):
         payload = codec.encode_belief_message(
             codec.BeliefMessage(1, self.me, b.info, b.vec, b.known, self._no_readings, self._no_sigma)
         )
-        other = self.inbox.decode(payload, self.me)
-        ci_diffusion_step(
-            self.fm, b, [Belief(other.info, other.vec, other.known)], self._no_readings[None], self._no_sigma[None]
-        )
+        batch, _ = codec.decode_belief_batch([self.inbox.decode(payload, self.me)])
+        ci_diffusion_step(self.fm, b, batch, self._no_readings[None], self._no_sigma[None])
         tick = codec.SensorReading(
             1, self.me, 1, None, 0.0, 0.0, 0, (), codec.TrafficTick(True, (), self._no_readings, self._no_sigma)
         )
