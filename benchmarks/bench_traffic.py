@@ -146,7 +146,8 @@ def realtime(steps: int | None) -> None:
         f"RMSE {d['rmse_position']:.3f} m"
     )
     print(
-        f"   CPU per step: world {1000 * world / max(d['steps'], 1):.1f} ms, all agents "
+        f"   CPU per step: world {1000 * world / max(d['steps'], 1):.1f} ms ("
+        f"{1000 * d['cpu_s_ticks'] / max(d['steps'] - 1, 1):.1f} ms between its first and last tick), all agents "
         f"{1000 * agents / max(d['steps'], 1):.1f} ms, launcher + router {1000 * launcher / max(d['steps'], 1):.1f} ms "
         f"= {(world + agents + launcher) / max(d['steps'], 1) / (2 * s.dt):.2f}× the {2000 * s.dt:.0f} ms two cores "
         "have per step"

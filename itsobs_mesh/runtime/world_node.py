@@ -123,6 +123,7 @@ class WorldProcess:
         self.stalls = 0
         self.t_start = self.t_end = None
         self.tick_times: list[float] = []  # when each tick's fan-out ended (monotonic)
+        self.tick_cpu: list[float] = []  # this process's CPU time then (first and last tick only)
         self.done = False
         self.exit_reason = ""
         self.live: Liveliness | None = None
@@ -327,6 +328,8 @@ class WorldProcess:
             "ticks_per_s": (len(self.tick_times) - 1) / (self.tick_times[-1] - self.tick_times[0])
             if len(self.tick_times) > 1 and self.tick_times[-1] > self.tick_times[0]
             else None,
+            # the world's CPU (every thread) from the first tick to the last: not what it does before or after
+            "cpu_s_ticks": self.tick_cpu[-1] - self.tick_cpu[0] if self.tick_cpu else None,
             "per_av": per_av,
             "messages_per_step": float(counts.mean()) if counts.size else 0.0,
             "messages_per_step_min": int(counts.min()) if counts.size else 0,
@@ -518,6 +521,11 @@ class WorldProcess:
             self._publish(nxt, sensor_pubs, truth_pub)
             last_tick = time.monotonic()  # the fan-out's end: its last AV, too, gets CATCH_UP_GAP·dt
             self.tick_times.append(last_tick)
+            cpu = time.process_time()
+            if len(self.tick_cpu) < 2:
+                self.tick_cpu.append(cpu)
+            else:
+                self.tick_cpu[1] = cpu
             if k < self.steps:
                 nxt = self._prepare_step()
             if self.mode == "lockstep":
