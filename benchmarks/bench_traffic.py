@@ -110,7 +110,7 @@ def speed(steps: int | None) -> None:
         print(f"   host load average (1 min) during the run: {f.read().split()[0]} on {os.cpu_count()} CPUs")
 
 
-def realtime(steps: int | None) -> None:
+def realtime(steps: int | None, agent_nice: int | None = None) -> None:
     from child_cpu import ChildCpu
 
     from itsobs_mesh.runtime.launcher import run_scenario
@@ -125,7 +125,15 @@ def realtime(steps: int | None) -> None:
         children.ready(info)
         first["launcher"] = time.process_time()  # this process: the launcher and its Zenoh router
 
-    res = run_scenario(path, mode="realtime", steps=n, join_timeout=120, run_timeout=300 + 3 * n * s.dt, on_ready=ready)
+    res = run_scenario(
+        path,
+        mode="realtime",
+        steps=n,
+        join_timeout=120,
+        run_timeout=300 + 3 * n * s.dt,
+        on_ready=ready,
+        agent_nice=agent_nice,
+    )
     launcher = time.process_time() - first.get("launcher", time.process_time())
     d = res.summary
     misses = sum(r.get("deadline_misses") or 0 for r in d["per_av"].values())
@@ -133,12 +141,15 @@ def realtime(steps: int | None) -> None:
     world = children.spent("world")
     agents = children.total() - world
     print(
-        f"\n== realtime: run {s.name} --mode realtime, {d['steps']} steps at {1 / s.dt:.0f} Hz, {len(s.av_ids)} AV processes"
+        f"\n== realtime: run {s.name} --mode realtime, {d['steps']} steps at {1 / s.dt:.0f} Hz, {len(s.av_ids)} AV processes "
+        f"(agents at nice +{res.summary.get('agent_nice', agent_nice)})"
     )
     print(
         f"   world overruns (ticks late by > dt/2): {d['world_overruns']} of {d['steps']} "
-        f"({100 * d['world_overruns'] / max(d['steps'], 1):.1f} %); its clock held {d['ticks_per_s']:.1f} Hz = "
-        f"{d['ticks_per_s'] * s.dt:.2f}× 20 Hz (first tick to last); fan-out max {d['world_fanout_max_ms']:.1f} ms"
+        f"({100 * d['world_overruns'] / max(d['steps'], 1):.1f} %), {d['world_overruns_after_steal']} of them after the "
+        f"hypervisor took >= 20 ms of CPU from this VM since the last tick on time; its clock held {d['ticks_per_s']:.1f} Hz = "
+        f"{d['ticks_per_s'] * s.dt:.2f}× 20 Hz (first tick to last); fan-out max {d['world_fanout_max_ms']:.1f} ms; "
+        f"late spans {d['world_overrun_spans'][:8]}"
     )
     print(
         f"   AV deadline misses: {misses} of {delivered} deliveries ({100 * misses / max(delivered, 1):.1f} %); "
@@ -242,6 +253,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", choices=("merge", "dense", "speed", "agent", "realtime"), action="append")
     ap.add_argument("--steps", type=int, help="steps per scenario (default: the scenario's, 80 s)")
+    ap.add_argument("--agent-nice", type=int, help="realtime: the agents' priority offset (default: run's, 10)")
     args = ap.parse_args()
     parts = args.only or ["merge", "dense", "speed", "agent", "realtime"]
     for name in ("merge", "dense"):
@@ -252,7 +264,7 @@ def main() -> int:
     if "agent" in parts:
         agent(args.steps)
     if "realtime" in parts:
-        realtime(args.steps)
+        realtime(args.steps, args.agent_nice)
     return 0
 
 

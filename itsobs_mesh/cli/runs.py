@@ -79,7 +79,7 @@ def add_run(sub) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="the spawned agents lower their CPU priority by N (0-19; default 10 in realtime, 0 in lockstep): "
+        help="the spawned agents lower their CPU priority by N (0-19; default 19 in realtime, 0 in lockstep): "
         "on a busy host an agent misses deadlines (counted) rather than the world sending late ticks",
     )
     add_json(p)

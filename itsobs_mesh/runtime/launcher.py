@@ -78,7 +78,7 @@ TOPOLOGIES = ("mesh", "router")
 # A realtime run's agents lower their CPU priority by this much (``process.lower_priority``; ``--agent-nice``):
 # on a host with less CPU than the AVs want, an agent misses deadlines instead of the world sending late
 # ticks (docs/decisions/traffic-runtime.md).
-REALTIME_AGENT_NICE = 10
+REALTIME_AGENT_NICE = 19
 
 
 class RunError(RuntimeError):
@@ -731,6 +731,7 @@ class _Run:
             _at_world_steps(faults["events"], s.pop("fault_steps"))
             faults["events"] = sorted(s.pop("traffic_events") + faults["events"], key=lambda e: e["step"])
         result.summary.update(faults)
+        result.summary["agent_nice"] = self.spec.agent_nice  # the spawned agents' CPU priority offset
         for c, e in self.extra_child:
             if e.records:
                 self._finish_recorder(c, e)

@@ -63,7 +63,7 @@ def lower_priority(nice: int) -> str | None:
     the run's clock, and when the host has less CPU than the AVs want, an agent that waits for the CPU
     misses a deadline (counted, reported) while a world that waits sends every AV its tick late.
     Measured, realtime dense-32, 400 steps: ticks late 397 of 400 with every process at nice 0; with the
-    agents' threads at nice 10 but not their autogroups, still 396; with both, 50."""
+    agents' threads at nice 10 but not their autogroups, still 396; with both, 50; with both at 19, 2–4."""
     if not isinstance(nice, int) or not 1 <= nice <= 19:
         raise ValueError(f"--nice {nice!r}: expected an integer in 1..19")
     try:
@@ -80,3 +80,15 @@ def lower_priority(nice: int) -> str | None:
         except (OSError, ValueError, IndexError) as exc:
             return f"{group}: {exc}"
     return None
+
+
+def host_steal_ms() -> float | None:
+    """CPU time the hypervisor has taken from this (virtual) machine since boot, in ms, summed over its CPUs
+    (``steal`` of /proc/stat's first line); None where the kernel does not say.  A realtime world counts the
+    late ticks that followed such a loss (``WorldProcess``), which no priority inside the machine can prevent."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return 1000.0 * int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None

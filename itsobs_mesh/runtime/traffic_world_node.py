@@ -269,6 +269,7 @@ class TrafficWorldProcess(WorldProcess):
         """After the last step, every AV that took it sends its final (an idle one's is not waited for)."""
         if self.mode == "realtime":
             self.stop.wait(self.scenario.dt)
+            self._drain()
         deadline = time.monotonic() + timeout
         last = self.active[self.steps]
         with self.cond:
@@ -279,6 +280,7 @@ class TrafficWorldProcess(WorldProcess):
                 if not missing or left <= 0 or self.exit_reason:
                     break
                 self.cond.wait(min(left, 0.1))
+        self._drain()  # the last steps' messages that came while it waited
         self._flush_scores()
         for k in sorted(self._frames):  # the last steps' posteriors (the finals) are in
             self._send_snapshot(k)

@@ -40,12 +40,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.fault_schedule import WorldFaults
 from itsobs_mesh.runtime.fault_view import is_fault_control
 from itsobs_mesh.runtime.keys import Keys
-from itsobs_mesh.runtime.process import OWNER_GRACE_S, install_signal_handlers, quiet_gc, setup_logging
+from itsobs_mesh.runtime.process import OWNER_GRACE_S, host_steal_ms, install_signal_handlers, quiet_gc, setup_logging
 from itsobs_mesh.runtime.session import Endpoints, KeyPublisher, Liveliness, SessionConfigError, open_session
 from itsobs_mesh.scenario import Scenario, load_scenario
 from itsobs_mesh.sim.metrics import mse as mse_of
@@ -57,6 +58,14 @@ log = logging.getLogger("itsobs_mesh.world")
 MODES = ("lockstep", "realtime")
 PROGRESS_PERIOD_S = 0.1
 MAX_OVERRUN_SPANS = 100  # the run's result names at most this many spans of late ticks
+# realtime: the AVs' messages wait in Zenoh's queue for the clock's thread (``WorldProcess._drain``); this many
+# (some 500 steps of 32 AVs) before Zenoh's receiving thread waits for room
+MSG_QUEUE = 16384
+# realtime: a late tick counts as after host steal when the hypervisor took at least this much CPU time from the
+# machine since the last tick on time (process.host_steal_ms).  Measured on this 2-vCPU VM, dense-32 at 20 Hz with the
+# world first (docs/decisions/traffic-runtime.md): each of the world's oversleeps of 11–63 ms followed 50–100 ms
+# of steal; 6 % of the other intervals had any.
+HOST_STEAL_MS = 20.0
 # realtime: a world behind its clock (descheduled, a host stall) sends its late ticks at least this many dt
 # apart, counted from the end of the previous fan-out (see ``_steps``; the AVs wait for their neighbours until
 # the next tick, ``AgentCore._realtime_wait``).  Measured with ``benchmarks/bench_runtime.py --only stalls``
@@ -117,6 +126,7 @@ class WorldProcess:
         self.decode_errors = 0
         self.k = 0
         self.overruns = 0
+        self.overruns_after_steal = 0  # of them, late after the host took CPU from this machine (HOST_STEAL_MS)
         self.overrun_spans: list[list[int]] = []  # [first, last] step of each run of late ticks (bounded)
         self.fanout_max_s = 0.0  # longest time from a tick's first to its last sensor put
         self.fanout_slow: list[int] = []  # realtime: steps whose fan-out took more than a quarter of dt
@@ -207,6 +217,15 @@ class WorldProcess:
                 self.est[self.steps, i] = np.nan
                 reason = f"a second, different final of AV {av}: neither is scored"
         self._bad(key, reason)
+
+    def _drain(self) -> None:
+        """Realtime: every AV message queued since the last call, taken as the callback takes it (a no-op in
+        lockstep, where the callback does)."""
+        q = getattr(self, "_msg_queue", None)
+        if q is None:
+            return
+        while (sample := q.try_recv()) is not None:
+            self._on_msg(sample)
 
     def _bad(self, key: str, reason: str) -> None:
         with self.cond:
@@ -336,6 +355,7 @@ class WorldProcess:
             "world_decode_errors": self.decode_errors,
             "final_conflicts": sorted(self.final_conflicts),
             "world_overruns": self.overruns,
+            "world_overruns_after_steal": self.overruns_after_steal,
             "world_overrun_spans": self.overrun_spans,
             "world_fanout_max_ms": 1000.0 * self.fanout_max_s,
             "world_fanout_slow_steps": list(self.fanout_slow),
@@ -351,11 +371,17 @@ class WorldProcess:
         # session.on_network_thread): on the world's receiving thread their decoding would share the GIL with
         # the tick fan-out, and measured either way (highway-32 realtime, 1200 steps) the misses are
         # dominated by bursts whose cause is not here — 0, 17, 27 runs with it, 0, 0, 459, 1, 207 without
+        # realtime: the AVs' messages queue in Zenoh (no Python thread of its own whose decoding competes with the
+        # clock's for the GIL) and the clock's thread takes them after each fan-out (_drain); lockstep: a callback,
+        # which wakes the barrier when the last one it waits for arrives
+        realtime = self.mode == "realtime"
+        handler = zenoh.handlers.FifoChannel(MSG_QUEUE) if realtime else self._on_msg
         subs = [
-            session.declare_subscriber(keys.all_msgs, self._on_msg),
+            session.declare_subscriber(keys.all_msgs, handler),
             session.declare_subscriber(keys.all_finals, self._on_final),
             session.declare_subscriber(keys.all_ctl, self._on_ctl),
         ]
+        self._msg_queue = subs[0] if realtime else None
         sensor_pubs = {a: KeyPublisher(session, keys.sensor(a)) for a in self.ids}  # (not declared: see there)
         truth_pub = KeyPublisher(session, keys.truth)
         progress_pub = KeyPublisher(session, keys.progress)
@@ -497,6 +523,7 @@ class WorldProcess:
         self.t_start = time.monotonic()
         dt = self.scenario.dt
         last_tick = -math.inf
+        steal = host_steal_ms() if self.mode == "realtime" else None
         nxt = self._prepare_step()
         for k in range(1, self.steps + 1):
             if self.stop.is_set():
@@ -509,17 +536,23 @@ class WorldProcess:
                 wait = max(nominal, last_tick + self.catch_up_gap * dt) - time.monotonic()
                 if wait > 0 and self.stop.wait(wait):
                     return
+                now_steal = host_steal_ms() if steal is not None else None
                 if time.monotonic() - nominal > 0.5 * dt:
                     self.overruns += 1
+                    # since the last tick on time: the ticks that catch up after a stolen interval are late too
+                    self.overruns_after_steal += now_steal is not None and now_steal - steal >= HOST_STEAL_MS
                     spans = self.overrun_spans
                     if spans and spans[-1][1] == k - 1:
                         spans[-1][1] = k
                     elif len(spans) < MAX_OVERRUN_SPANS:
                         spans.append([k, k])
+                else:
+                    steal = now_steal
             if k in self.faults.schedule:  # executed by the launcher, announced before the tick
                 self.faults.apply_due(self.session, k)
             self._publish(nxt, sensor_pubs, truth_pub)
             last_tick = time.monotonic()  # the fan-out's end: its last AV, too, gets CATCH_UP_GAP·dt
+            self._drain()
             self.tick_times.append(last_tick)
             cpu = time.process_time()
             if len(self.tick_cpu) < 2:
@@ -568,6 +601,7 @@ class WorldProcess:
         """After the last step, wait (bounded) for every live AV's final posterior."""
         if self.mode == "realtime":
             self.stop.wait(self.scenario.dt)  # the last step's deadline
+            self._drain()
         deadline = time.monotonic() + timeout
         with self.cond:
             while True:
@@ -575,8 +609,9 @@ class WorldProcess:
                 missing = [a for a in self.ids if a in present and a not in self.finals]
                 left = deadline - time.monotonic()
                 if not missing or left <= 0 or self.exit_reason:
-                    return
+                    break
                 self.cond.wait(min(left, 0.1))
+        self._drain()  # the last steps' messages that came while it waited
 
 
 def write_result(wp: WorldProcess, path: str | Path) -> None:

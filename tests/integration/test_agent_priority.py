@@ -41,6 +41,15 @@ def _group_nice(pid: int) -> int | None:
     return int(path.read_text().split()[-1]) if path.exists() else None
 
 
+def test_host_steal_is_read_where_the_kernel_gives_it():
+    from itsobs_mesh.runtime.process import host_steal_ms
+
+    got = host_steal_ms()
+    assert got is None or got >= 0.0
+    if Path("/proc/stat").exists():
+        assert isinstance(got, float)
+
+
 def test_lower_priority_sets_the_threads_and_the_autogroup():
     code = (
         "import os, threading; from itsobs_mesh.runtime.process import lower_priority\n"
@@ -78,7 +87,14 @@ def test_agents_run_below_the_world_in_realtime_only(mode):
         threading.Thread(target=read, daemon=True).start()
 
     res = run_scenario(FIG1, mode=mode, steps=60, join_timeout=60, run_timeout=120, on_ready=ready)
-    assert res.summary["completed"], res.summary["exit_reason"]
+    s = res.summary
+    assert s["completed"], s["exit_reason"]
+    assert s["agent_nice"] == (REALTIME_AGENT_NICE if mode == "realtime" else 0)
+    # the clock's own rate and CPU, and the late ticks that followed the host's steal (a subset of all late ones)
+    assert s["ticks_per_s"] > 0 and s["cpu_s_ticks"] > 0
+    assert 0 <= s["world_overruns_after_steal"] <= s["world_overruns"]
+    if mode == "lockstep":
+        assert s["world_overruns"] == 0
     agents = {k: v for k, v in seen.items() if k.startswith("av-")}
     assert len(agents) == 4 and "world" in seen, seen
     want = REALTIME_AGENT_NICE if mode == "realtime" else 0
