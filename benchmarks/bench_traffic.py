@@ -13,9 +13,11 @@ carry covariances.  Then the speed of `simulate` on the merge scenario without b
 (wall and this process's CPU time: on a shared host the CPU figure is the one to compare),
 its ratio to the 200 steps/s target and to real time (20 Hz), and SUMO's own share measured alone.
 Then (``realtime``) the distributed run of dense-32 at 20 Hz (a world process and 32 AV processes over
-Zenoh, ``run --mode realtime``): the ticks the world sent late by more than dt/2 (its overruns), the
-rate it held against 20 Hz, the senders' messages the AVs missed at their deadline against every
-delivery the radio made, and the CPU time per step of the world and of all agents (read from /proc)
+Zenoh, ``run --mode realtime``; ``--agent-nice N`` sets the agents' priority offset, the run's default
+otherwise): the ticks the world sent late by more than dt/2 (its overruns) and how many of them followed
+CPU time the hypervisor took from this machine (``world_overruns_after_steal``), the rate its clock held
+against 20 Hz, the senders' messages the AVs missed at their deadline against every delivery the radio
+made, and the CPU time per step of the world (and of its clock alone) and of all agents (read from /proc)
 and of the launcher (its Zenoh router routes every message) against the 100 ms two cores have per 50 ms step.
 Targets (issue 18.8): on trackable steps coverage within 5 % of central and RMSE ≤ 1.5× central;
 far above local-only; ≥ 200 steps/s on the merge scenario; realtime 20 Hz on dense-32 with zero

@@ -7,9 +7,6 @@ lockstep a scheduled fault is applied exactly at its step, so those runs reprodu
 from __future__ import annotations
 
 import dataclasses
-import os
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -17,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from builders import write_scenario
+from hand_started import inject as inject_cli
 
 from itsobs_mesh.design import default_design, simple_design
 from itsobs_mesh.runtime.launcher import run_scenario
@@ -191,17 +189,6 @@ def test_loss_on_every_link_of_platoon16_keeps_every_mse_bounded(tmp_path):
     print(f"platoon-16, 5% loss on every arc: mean MSE ratio to the loss-free run = {ratio:.3f}")
 
 
-def _inject(run_id: str, endpoint: str, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run(
-        [sys.executable, "-m", "itsobs_mesh", "inject", "--run", run_id, "--connect", endpoint, *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
-
-
 def _run_injecting(path: Path, design, at_step: int, inject, **kw):
     """``_run``, and once the world reports step ``at_step``, ``inject(run_id, endpoint, results)`` on a thread
     of its own (``itsobs-mesh inject`` from outside, as a user would).  Returns (run result, results); an
@@ -237,11 +224,11 @@ def test_realtime_pause_detected_others_go_on_resume_catches_up_and_inject_error
     design = default_design(scn)
 
     def inject(run_id, ep, results):
-        results["unknown"] = _inject(run_id, ep, "kill", "zz")
-        results["nolink"] = _inject(run_id, ep, "link-down", "b", "d")
-        results["pause"] = _inject(run_id, ep, "pause", "b")
+        results["unknown"] = inject_cli(run_id, ep, "kill", "zz")
+        results["nolink"] = inject_cli(run_id, ep, "link-down", "b", "d")
+        results["pause"] = inject_cli(run_id, ep, "pause", "b")
         time.sleep(3.0)
-        results["resume"] = _inject(run_id, ep, "resume", "b")
+        results["resume"] = inject_cli(run_id, ep, "resume", "b")
 
     res, results = _run_injecting(path, design, 60, inject, mode="realtime")
     assert "error" not in results, results.get("error")
@@ -364,9 +351,9 @@ def test_lockstep_run_survives_a_long_pause_of_an_av(tmp_path):
     scn = load_scenario(path)
 
     def inject(run_id, ep, results):
-        results["pause"] = _inject(run_id, ep, "pause", "b")
+        results["pause"] = inject_cli(run_id, ep, "pause", "b")
         time.sleep(6.0)  # well past the 1 s lease, while the others run on at full speed
-        results["resume"] = _inject(run_id, ep, "resume", "b")
+        results["resume"] = inject_cli(run_id, ep, "resume", "b")
 
     res, results = _run_injecting(path, simple_design(scn), 500, inject, run_timeout=240)
     assert "error" not in results, results.get("error")

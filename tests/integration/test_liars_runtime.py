@@ -12,9 +12,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from hand_started import run_with_hand_started_agent
 
 from itsobs_mesh.design import default_design, save_design
-from itsobs_mesh.runtime.launcher import EXIT_OVERLOADED, run_scenario
+from itsobs_mesh.runtime.launcher import EXIT_OVERLOADED
 from itsobs_mesh.scenario import load_scenario
 from itsobs_mesh.sim.simulate import simulate
 
@@ -38,32 +39,16 @@ def test_a_hand_started_liar_is_isolated_by_its_neighbours_as_in_simulate(tmp_pa
         tamper=lambda k, j, x: x + 500.0 if (j == b and k >= start) else x,
     )
     assert sim.summary()["liars"] == ["b"]
-    hand: list[subprocess.Popen] = []
-
-    def start_b(info):
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
-        cmd = [sys.executable, "-m", "itsobs_mesh", "agent", "--scenario", str(FIG1), "--id", "b"]
-        cmd += ["--run", info["run_id"], "--connect", info["endpoints"][0], "--design", str(dfile)]
-        cmd += ["--tamper", str(start), "500"]
-        hand.append(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-
-    try:
-        res = run_scenario(
-            FIG1,
-            steps=steps,
-            design=dfile,
-            external=["b"],
-            on_started=start_b,
-            join_timeout=60,
-            run_timeout=240,
-            isolate=True,
-        )
-        assert hand[0].wait(15) == 0
-    finally:
-        for p in hand:
-            if p.poll() is None:
-                p.kill()
-                p.wait(5)
+    res, _ = run_with_hand_started_agent(
+        FIG1,
+        "b",
+        ["--design", str(dfile), "--tamper", str(start), "500"],
+        steps=steps,
+        design=dfile,
+        join_timeout=60,
+        run_timeout=240,
+        isolate=True,
+    )
     honest = [i for i in range(len(scn.av_ids)) if i != b]
     diff = np.abs(res.estimates[:, honest] - sim.estimates[:, honest])
     assert diff.max() <= 1e-9, diff.max()

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hand_started import run_with_hand_started_agent
 
 from itsobs_mesh.design import default_design
 from itsobs_mesh.runtime.launcher import ExtraProcess, RunError, run_scenario
@@ -286,46 +287,9 @@ def test_an_agent_started_by_hand_joins_the_run(reference, tmp_path):
     dfile = tmp_path / "fig1-design.npz"
     save_design(design, dfile, scn)
     sim = simulate(scn, design=load_design(dfile, scn), steps=STEPS)
-    hand: list[subprocess.Popen] = []
-
-    def start_c(info):
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
-        hand.append(
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "itsobs_mesh",
-                    "agent",
-                    "--scenario",
-                    str(FIG1),
-                    "--id",
-                    "c",
-                    "--run",
-                    info["run_id"],
-                    "--connect",
-                    info["endpoints"][0],
-                    "--design",
-                    str(dfile),
-                ],
-                env=env,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-            )
-        )
-
-    try:
-        res = run_scenario(
-            FIG1, steps=STEPS, design=dfile, external=["c"], on_started=start_c, join_timeout=60, run_timeout=120
-        )
-        out, _ = hand[0].communicate(timeout=15)
-        assert hand[0].returncode == 0  # it leaves on the launcher's ctl/stop
-    finally:
-        for p in hand:
-            if p.poll() is None:
-                p.kill()
-                p.wait(5)
+    res, out = run_with_hand_started_agent(
+        FIG1, "c", ["--design", str(dfile)], steps=STEPS, design=dfile, join_timeout=60, run_timeout=120
+    )
     _assert_same_estimates(res, sim)
     assert res.summary["external"] == ["c"] and res.summary["per_av"]["c"]["decode_errors"] == 0
     # it says it joined, and its summary at the end (steps done, what it heard, its error counters)
@@ -355,55 +319,16 @@ def test_a_compromised_vehicle_is_gated_exactly_as_in_simulate(reference, tmp_pa
         scn, design=design, steps=STEPS, tamper=lambda k, j, x: x + 500.0 if (j == b and k >= 40) else x, isolate=False
     )
     assert sim.gate_flags["c"]["b"] > 0
-    hand: list[subprocess.Popen] = []
-
-    def start_b(info):
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
-        hand.append(
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "itsobs_mesh",
-                    "agent",
-                    "--scenario",
-                    str(FIG1),
-                    "--id",
-                    "b",
-                    "--run",
-                    info["run_id"],
-                    "--connect",
-                    info["endpoints"][0],
-                    "--design",
-                    str(dfile),
-                    "--tamper",
-                    "40",
-                    "500",
-                    "--no-isolate",
-                ],
-                env=env,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE,
-            )
-        )
-
-    try:
-        res = run_scenario(
-            FIG1,
-            steps=STEPS,
-            design=dfile,
-            external=["b"],
-            on_started=start_b,
-            join_timeout=60,
-            run_timeout=120,
-            isolate=False,
-        )
-        assert hand[0].wait(15) == 0
-    finally:
-        for p in hand:
-            if p.poll() is None:
-                p.kill()
-                p.wait(5)
+    res, _ = run_with_hand_started_agent(
+        FIG1,
+        "b",
+        ["--design", str(dfile), "--tamper", "40", "500", "--no-isolate"],
+        steps=STEPS,
+        design=dfile,
+        join_timeout=60,
+        run_timeout=120,
+        isolate=False,
+    )
     honest = [i for i in range(len(scn.av_ids)) if i != b]
     diff = np.abs(res.estimates[:, honest] - sim.estimates[:, honest])
     assert diff.max() <= 1e-9, diff.max()

@@ -6,7 +6,6 @@ road and entering it late, restarted, and with faults injected live (``itsobs-me
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import threading
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hand_started import inject
 
 from itsobs_mesh.runtime.launcher import run_scenario
 from itsobs_mesh.scenario import load_scenario, scenario_from_dict, scenario_to_dict, scenario_to_toml
@@ -179,17 +179,6 @@ def test_lockstep_traffic_restarts_and_pauses_equal_simulate(tmp_path):
     assert sorted(s["agents_reporting"]) == sorted(load_scenario(path).av_ids)
 
 
-def _inject(run_id: str, endpoint: str, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run(
-        [sys.executable, "-m", "itsobs_mesh", "inject", "--run", run_id, "--connect", endpoint, *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
-
-
 def test_lockstep_traffic_run_with_live_link_down_and_kill(tmp_path):
     """``itsobs-mesh inject`` on a lockstep traffic run: a link-down, then a kill.  Each event reports the step
     the world's ticks first applied it (a live fault can land after the step announced); with the link-down
@@ -209,9 +198,9 @@ def test_lockstep_traffic_run_with_live_link_down_and_kill(tmp_path):
     def driver():
         try:
             wait_for(40)
-            results["down"] = _inject(info["run"], info["ep"], "--json", "link-down", "a2", "a7")
+            results["down"] = inject(info["run"], info["ep"], "--json", "link-down", "a2", "a7")
             wait_for(step["k"] + 30)
-            results["kill"] = _inject(info["run"], info["ep"], "--json", "kill", "a4")
+            results["kill"] = inject(info["run"], info["ep"], "--json", "kill", "a4")
         except Exception as exc:  # reported by the assertions below
             results["error"] = exc
 
