@@ -175,3 +175,64 @@ def test_traffic_tick_and_snapshot_round_trip_and_reject_garbage(setup):
     bad = codec.encode_belief_message(codec.BeliefMessage(1, "a1", b.info, b.vec, b.known, y, s, trace=np.zeros(N)))
     with pytest.raises(codec.CodecError, match="trace"):
         codec.decode_belief_message(bad, sender="a1", hdvs=N, m=m, p=p)
+
+
+def test_a_message_whose_numbers_are_bad_is_named_and_the_others_are_used(setup):
+    """The numbers of a step's messages are checked together when the step is taken (codec.decode_belief_batch):
+    one sender's Ω that is not positive definite is a decode error naming its key; the other sender is fused."""
+    core = _machine(setup)
+    keys = core.keys
+    N = setup.shape[0]
+    start = Belief.initial(setup.model, N)
+    y1, s1 = _readings(setup, 7, frac=1.0)
+    known = ci_diffusion_step(setup.model, start, [], y1[None], s1[None])
+    core.on_tick(keys.sensor("a0"), _tick(setup, "a0", 1, senders=("a1", "a2"), seed=1), 0.0)
+    core.poll(0.0)
+    good, (ya, sa) = _neighbour(setup, "a1", 1, known, 2)
+    info = known.info.copy()
+    info[3] = -np.eye(info.shape[1])  # symmetric, finite, not positive definite, on a block it says it knows
+    bad = codec.encode_belief_message(
+        codec.BeliefMessage(1, "a2", info, known.vec, known.known, ya, sa, trace=np.where(known.known, 1.0, np.nan))
+    )
+    core.on_message(keys.to("a1", "a0"), good, 0.0)
+    core.on_message(keys.to("a2", "a0"), bad, 0.0)  # its envelope is fine: filed, its numbers checked at the step
+    logs = [a.text for a in core.poll(0.0) if hasattr(a, "text")]
+    assert core.k == 1 and core.counters.decode_errors == 1
+    assert any(keys.to("a2", "a0") in t and "not positive definite" in t for t in logs), logs
+    assert core.heard_last == ("a1",)
+    y0, s0 = _readings(setup, 1)
+    expect = ci_diffusion_step(setup.model, start, [known], np.stack([y0, ya]), np.stack([s0, sa]))
+    np.testing.assert_allclose(core.belief.info, expect.info, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(core.belief.vec, expect.vec, rtol=0, atol=1e-9)
+
+
+def test_a_batch_decodes_as_its_messages_one_by_one_and_names_the_bad_ones(setup):
+    N, m, p = setup.shape
+    start = Belief.initial(setup.model, N)
+    beliefs = [
+        ci_diffusion_step(setup.model, start, [], _readings(setup, s, 1.0)[0][None], np.full((1, N), 0.5))
+        for s in range(3)
+    ]
+    payloads = [_neighbour(setup, f"a{i}", 4, b, 10 + i)[0] for i, b in enumerate(beliefs)]
+    envelopes = [codec.decode_belief_envelope(x, sender=f"a{i}", hdvs=N, m=m, p=p) for i, x in enumerate(payloads)]
+    batch, errors = codec.decode_belief_batch(envelopes)
+    assert errors == {} and len(batch) == 3
+    for i, x in enumerate(payloads):
+        one = codec.decode_belief_message(x, sender=f"a{i}", hdvs=N, m=m, p=p)
+        got = batch.message(i)
+        for name in ("info", "vec", "known", "trace", "readings", "sigma"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(one, name), err_msg=name)
+    y, s = _readings(setup, 5)
+    s = s.copy()
+    s[np.isfinite(y[:, 0])] = -1.0  # a σ ≤ 0 where it read
+    worse = codec.encode_belief_message(
+        codec.BeliefMessage(4, "a1", beliefs[1].info, beliefs[1].vec, beliefs[1].known, y, s, trace=beliefs[1].trace)
+    )
+    envelopes[1] = codec.decode_belief_envelope(worse, sender="a1", hdvs=N, m=m, p=p)
+    batch, errors = codec.decode_belief_batch(envelopes)
+    assert list(errors) == [1] and "sigma" in errors[1]
+    assert [e.sender for e in batch.envelopes] == ["a0", "a2"]
+    np.testing.assert_array_equal(batch.info[1], beliefs[2].info)
+    assert codec.decode_belief_batch([]) == (None, {})
+    with pytest.raises(codec.CodecError, match="sigma"):
+        codec.decode_belief_batch([envelopes[1]])
