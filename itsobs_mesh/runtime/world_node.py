@@ -134,6 +134,7 @@ class WorldProcess:
         self.t_start = self.t_end = None
         self.tick_times: list[float] = []  # when each tick's fan-out ended (monotonic)
         self.tick_cpu: list[float] = []  # this process's CPU time then (first and last tick only)
+        self._msg_queue = None  # realtime: the Zenoh queue of the AVs' messages (run), taken by _drain
         self.done = False
         self.exit_reason = ""
         self.live: Liveliness | None = None
@@ -221,7 +222,7 @@ class WorldProcess:
     def _drain(self) -> None:
         """Realtime: every AV message queued since the last call, taken as the callback takes it (a no-op in
         lockstep, where the callback does)."""
-        q = getattr(self, "_msg_queue", None)
+        q = self._msg_queue
         if q is None:
             return
         while (sample := q.try_recv()) is not None:
@@ -367,13 +368,12 @@ class WorldProcess:
     def run(self, session) -> int:
         keys = self.keys
         self.session = session
-        # the AV messages keep the default Python thread of their own (unlike the agents' data, see
-        # session.on_network_thread): on the world's receiving thread their decoding would share the GIL with
-        # the tick fan-out, and measured either way (highway-32 realtime, 1200 steps) the misses are
-        # dominated by bursts whose cause is not here — 0, 17, 27 runs with it, 0, 0, 459, 1, 207 without
-        # realtime: the AVs' messages queue in Zenoh (no Python thread of its own whose decoding competes with the
-        # clock's for the GIL) and the clock's thread takes them after each fan-out (_drain); lockstep: a callback,
-        # which wakes the barrier when the last one it waits for arrives
+        # the AVs' messages: in lockstep a callback with the default Python thread of its own (unlike the agents'
+        # data, see session.on_network_thread), which wakes the barrier when the last one it waits for arrives; on
+        # the world's receiving thread their decoding would share the GIL with the tick fan-out (measured either
+        # way, highway-32 realtime, 1200 steps: 0, 17, 27 misses with it, 0, 0, 459, 1, 207 without).  In realtime
+        # they queue in Zenoh and the clock's thread takes them after each fan-out (_drain): no thread of the
+        # world's competes with its clock for the GIL (docs/decisions/traffic-runtime.md)
         realtime = self.mode == "realtime"
         handler = zenoh.handlers.FifoChannel(MSG_QUEUE) if realtime else self._on_msg
         subs = [
