@@ -13,8 +13,8 @@ carry covariances.  Then the speed of `simulate` on the merge scenario without b
 (wall and this process's CPU time: on a shared host the CPU figure is the one to compare),
 its ratio to the 200 steps/s target and to real time (20 Hz), and SUMO's own share measured alone.
 Then (``realtime``) the distributed run of dense-32 at 20 Hz (a world process and 32 AV processes over
-Zenoh, ``run --mode realtime``; ``--agent-nice N`` sets the agents' priority offset, the run's default
-otherwise): the ticks the world sent late by more than dt/2 (its overruns) and how many of them followed
+Zenoh, ``run --mode realtime --agent-nice 19``: the agents after the world, as on a host that runs
+nothing else; ``--agent-nice N`` to compare): the ticks the world sent late by more than dt/2 (its overruns) and how many of them followed
 CPU time the hypervisor took from this machine (``world_overruns_after_steal``), the rate its clock held
 against 20 Hz, the senders' messages the AVs missed at their deadline against every delivery the radio
 made, and the CPU time per step of the world (and of its clock alone) and of all agents (read from /proc)
@@ -112,7 +112,7 @@ def speed(steps: int | None) -> None:
         print(f"   host load average (1 min) during the run: {f.read().split()[0]} on {os.cpu_count()} CPUs")
 
 
-def realtime(steps: int | None, agent_nice: int | None = None) -> None:
+def realtime(steps: int | None, agent_nice: int = 19) -> None:
     from child_cpu import ChildCpu
 
     from itsobs_mesh.runtime.launcher import run_scenario
@@ -149,7 +149,7 @@ def realtime(steps: int | None, agent_nice: int | None = None) -> None:
     print(
         f"   world overruns (ticks late by > dt/2): {d['world_overruns']} of {d['steps']} "
         f"({100 * d['world_overruns'] / max(d['steps'], 1):.1f} %), {d['world_overruns_after_steal']} of them after the "
-        f"hypervisor took >= 20 ms of CPU from this VM since the last tick on time; its clock held {d['ticks_per_s']:.1f} Hz = "
+        f"hypervisor took >= 20 ms of CPU from this VM just before their span; its clock held {d['ticks_per_s']:.1f} Hz = "
         f"{d['ticks_per_s'] * s.dt:.2f}× 20 Hz (first tick to last); fan-out max {d['world_fanout_max_ms']:.1f} ms; "
         f"late spans {d['world_overrun_spans'][:8]}"
     )
@@ -255,7 +255,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", choices=("merge", "dense", "speed", "agent", "realtime"), action="append")
     ap.add_argument("--steps", type=int, help="steps per scenario (default: the scenario's, 80 s)")
-    ap.add_argument("--agent-nice", type=int, help="realtime: the agents' priority offset (default: run's, 10)")
+    ap.add_argument(
+        "--agent-nice",
+        type=int,
+        default=19,
+        help="realtime: run --agent-nice (default 19: this host runs nothing else)",
+    )
     args = ap.parse_args()
     parts = args.only or ["merge", "dense", "speed", "agent", "realtime"]
     for name in ("merge", "dense"):

@@ -77,10 +77,10 @@ def add_run(sub) -> None:
     p.add_argument(
         "--agent-nice",
         type=int,
-        default=None,
+        default=0,
         metavar="N",
-        help="the spawned agents lower their CPU priority by N (0-19; default 19 in realtime, 0 in lockstep): "
-        "on a busy host an agent misses deadlines (counted) rather than the world sending late ticks",
+        help="the spawned agents lower their CPU priority by N (0-19, default 0): with 19 on a host that runs "
+        "nothing else, an agent short of CPU misses deadlines (counted) rather than the world sending late ticks",
     )
     add_json(p)
     add_isolate(p)

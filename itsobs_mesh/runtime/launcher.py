@@ -75,10 +75,11 @@ from itsobs_mesh.scenario import Scenario, load_scenario
 
 MODES = ("lockstep", "realtime")
 TOPOLOGIES = ("mesh", "router")
-# A realtime run's agents lower their CPU priority by this much (``process.lower_priority``; ``--agent-nice``):
-# on a host with less CPU than the AVs want, an agent misses deadlines instead of the world sending late
-# ticks (docs/decisions/traffic-runtime.md).
-REALTIME_AGENT_NICE = 19
+# ``--agent-nice`` for a realtime run on a host that runs nothing else (``process.lower_priority``): an agent short
+# of CPU misses deadlines instead of the world sending late ticks (docs/decisions/traffic-runtime.md).  Not the
+# default: the agents would come after every other process of the machine too (seen: with 19 by default, two
+# realtime CLI tests failed while three other test runs shared the host, their agents late on most steps).
+DEDICATED_HOST_AGENT_NICE = 19
 
 
 class RunError(RuntimeError):
@@ -278,7 +279,7 @@ def run_scenario(
     world_args: Sequence[str] = (),
     isolate: bool | None = None,
     fallback: bool = False,
-    agent_nice: int | None = None,
+    agent_nice: int = 0,
 ) -> RunResult:
     """Run ``scenario`` as a distributed system and return its result.
 
@@ -298,8 +299,7 @@ def run_scenario(
     ``fallback``: every agent runs alone while it hears too little (``estimation/fallback.py``, its
     ``DEFAULT_RULE``; opt-in: ``--fallback``).
     ``agent_nice``: the agents it spawns lower their CPU priority by this much (``process.lower_priority``;
-    None, the default: :data:`REALTIME_AGENT_NICE` in a realtime run, 0 in a lockstep one, whose clock
-    waits for everyone anyway).
+    default 0; :data:`DEDICATED_HOST_AGENT_NICE` keeps a realtime run's clock on a host that runs nothing else).
     """
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -351,7 +351,7 @@ class _RunSpec:
     world_args: tuple[str, ...]
     isolate: bool | None = None  # every agent runs its liar detector (None: in lockstep; moving traffic ignores it)
     fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
-    agent_nice: int | None = None  # the agents lower their CPU priority by this (None: by mode)
+    agent_nice: int = 0  # the agents lower their CPU priority by this (process.lower_priority)
 
 
 class _Run:
@@ -366,8 +366,6 @@ class _Run:
     def __init__(self, spec: _RunSpec, *, progress, on_started, on_ready) -> None:
         if spec.isolate is None:  # the default: the liar detector in lockstep, not in realtime (REALTIME_ISOLATE)
             spec = replace(spec, isolate=spec.mode != "realtime")
-        if spec.agent_nice is None:
-            spec = replace(spec, agent_nice=REALTIME_AGENT_NICE if spec.mode == "realtime" else 0)
         if not isinstance(spec.agent_nice, int) or not 0 <= spec.agent_nice <= 19:
             raise ValueError(f"--agent-nice {spec.agent_nice!r}: expected an integer in 0..19")
         self.spec = spec
@@ -970,7 +968,7 @@ class RunOptions:
     quiet_zenoh: bool = False  # Zenoh logs to stdout: keep a JSON report there parseable
     isolate: bool | None = None  # every agent runs its liar detector (None: in lockstep; moving traffic ignores it)
     fallback: bool = False  # every agent runs alone while it hears too little (estimation/fallback.py)
-    agent_nice: int | None = None  # the agents lower their CPU priority by this (None: by mode, run_scenario)
+    agent_nice: int = 0  # the agents lower their CPU priority by this (run_scenario)
 
 
 def launch(

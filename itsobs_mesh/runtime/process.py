@@ -59,9 +59,10 @@ def lower_priority(nice: int) -> str | None:
     its own): ``os.nice`` for the threads, and ``/proc/self/autogroup`` for the group, where the kernel
     has it.  An unprivileged process may lower its own priority, never raise it.
 
-    Why an agent does it in a realtime run on one host (docs/decisions/traffic-runtime.md): the world is
-    the run's clock, and when the host has less CPU than the AVs want, an agent that waits for the CPU
-    misses a deadline (counted, reported) while a world that waits sends every AV its tick late.
+    Why an agent may do it in a realtime run on one host (``run --agent-nice``; docs/decisions/traffic-runtime.md):
+    the world is the run's clock, and when the host has less CPU than the AVs want, an agent that waits for
+    the CPU misses a deadline (counted, reported) while a world that waits sends every AV its tick late.
+    The price: the agents then come after every other process of the machine as well.
     Measured, realtime dense-32, 400 steps: ticks late 397 of 400 with every process at nice 0; with the
     agents' threads at nice 10 but not their autogroups, still 396; with both, 50; with both at 19, 2–4."""
     if not isinstance(nice, int) or not 1 <= nice <= 19:

@@ -61,8 +61,8 @@ MAX_OVERRUN_SPANS = 100  # the run's result names at most this many spans of lat
 # realtime: the AVs' messages wait in Zenoh's queue for the clock's thread (``WorldProcess._drain``); this many
 # (some 500 steps of 32 AVs) before Zenoh's receiving thread waits for room
 MSG_QUEUE = 16384
-# realtime: a late tick counts as after host steal when the hypervisor took at least this much CPU time from the
-# machine since the last tick on time (process.host_steal_ms).  Measured on this 2-vCPU VM, dense-32 at 20 Hz with the
+# realtime: a span of late ticks counts as after host steal when the hypervisor took at least this much CPU time
+# from the machine in the interval before its first tick (process.host_steal_ms).  Measured on this 2-vCPU VM, dense-32 at 20 Hz with the
 # world first (docs/decisions/traffic-runtime.md): each of the world's oversleeps of 11–63 ms followed 50–100 ms
 # of steal; 6 % of the other intervals had any.
 HOST_STEAL_MS = 20.0
@@ -524,6 +524,7 @@ class WorldProcess:
         dt = self.scenario.dt
         last_tick = -math.inf
         steal = host_steal_ms() if self.mode == "realtime" else None
+        span_stolen = False  # whether the current span of late ticks began after host steal
         nxt = self._prepare_step()
         for k in range(1, self.steps + 1):
             if self.stop.is_set():
@@ -539,9 +540,11 @@ class WorldProcess:
                 now_steal = host_steal_ms() if steal is not None else None
                 if time.monotonic() - nominal > 0.5 * dt:
                     self.overruns += 1
-                    # since the last tick on time: the ticks that catch up after a stolen interval are late too
-                    self.overruns_after_steal += now_steal is not None and now_steal - steal >= HOST_STEAL_MS
                     spans = self.overrun_spans
+                    if not (spans and spans[-1][1] == k - 1):  # a span starts: steal in the interval just before?
+                        span_stolen = now_steal is not None and now_steal - steal >= HOST_STEAL_MS
+                    # the ticks that catch up after the first late one are late too: theirs is the span's cause
+                    self.overruns_after_steal += span_stolen
                     if spans and spans[-1][1] == k - 1:
                         spans[-1][1] = k
                     elif len(spans) < MAX_OVERRUN_SPANS:

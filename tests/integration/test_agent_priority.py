@@ -1,5 +1,5 @@
-"""A realtime run's agents lower their CPU priority (threads and autogroup) so the world's clock keeps time
-on a busy host; a lockstep run's do not; ``lower_priority`` itself (runtime/process.py)."""
+"""``run --agent-nice N``: the agents lower their CPU priority (threads and autogroup) so that a realtime run's
+clock keeps time on a host short of CPU; by default they do not; ``lower_priority`` itself (runtime/process.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from itsobs_mesh.runtime.launcher import REALTIME_AGENT_NICE, run_scenario
+from itsobs_mesh.runtime.launcher import DEDICATED_HOST_AGENT_NICE, run_scenario
 
 pytestmark = pytest.mark.integration
 
@@ -71,8 +71,10 @@ def test_lower_priority_sets_the_threads_and_the_autogroup():
             lower_priority(bad)
 
 
-@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
-def test_agents_run_below_the_world_in_realtime_only(mode):
+@pytest.mark.parametrize(
+    "mode, nice", [("realtime", DEDICATED_HOST_AGENT_NICE), ("realtime", 0), ("lockstep", 0), ("lockstep", 5)]
+)
+def test_agents_run_below_the_world_by_agent_nice(mode, nice):
     seen: dict[str, tuple[int, int | None]] = {}
 
     def ready(info: dict) -> None:
@@ -86,10 +88,10 @@ def test_agents_run_below_the_world_in_realtime_only(mode):
 
         threading.Thread(target=read, daemon=True).start()
 
-    res = run_scenario(FIG1, mode=mode, steps=60, join_timeout=60, run_timeout=120, on_ready=ready)
+    res = run_scenario(FIG1, mode=mode, steps=60, join_timeout=60, run_timeout=120, on_ready=ready, agent_nice=nice)
     s = res.summary
     assert s["completed"], s["exit_reason"]
-    assert s["agent_nice"] == (REALTIME_AGENT_NICE if mode == "realtime" else 0)
+    assert s["agent_nice"] == nice
     # the clock's own rate and CPU, and the late ticks that followed the host's steal (a subset of all late ones)
     assert s["ticks_per_s"] > 0 and s["cpu_s_ticks"] > 0
     assert 0 <= s["world_overruns_after_steal"] <= s["world_overruns"]
@@ -97,7 +99,7 @@ def test_agents_run_below_the_world_in_realtime_only(mode):
         assert s["world_overruns"] == 0
     agents = {k: v for k, v in seen.items() if k.startswith("av-")}
     assert len(agents) == 4 and "world" in seen, seen
-    want = REALTIME_AGENT_NICE if mode == "realtime" else 0
+    want = nice
     base = os.nice(0)
     assert all(nice == min(19, base + want) for nice, _ in agents.values()), seen
     assert seen["world"][0] == base, seen
