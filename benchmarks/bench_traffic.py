@@ -144,7 +144,7 @@ def realtime(steps: int | None, agent_nice: int = 19) -> None:
     agents = children.total() - world
     print(
         f"\n== realtime: run {s.name} --mode realtime, {d['steps']} steps at {1 / s.dt:.0f} Hz, {len(s.av_ids)} AV processes "
-        f"(agents at nice +{res.summary.get('agent_nice', agent_nice)})"
+        f"(agents at nice +{res.summary['agent_nice']})"
     )
     print(
         f"   world overruns (ticks late by > dt/2): {d['world_overruns']} of {d['steps']} "

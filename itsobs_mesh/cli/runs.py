@@ -262,7 +262,7 @@ def add_agent(sub) -> None:
         default=0,
         metavar="N",
         help="lower this agent's CPU priority by N (1-19; its threads and its autogroup) before it starts: "
-        "`run --mode realtime` does so (--agent-nice) to keep the world's clock on time on a busy host",
+        "`run --agent-nice N` passes it to the agents it spawns, to keep a realtime world's clock on time",
     )
     p.add_argument(
         "--stall-timeout",

@@ -768,7 +768,7 @@ def decode_belief_envelope(
     for name, want, got in (("HDVs", hdvs, N), ("state size", m, mm), ("readings", p, pp)):
         if want is not None and got != want:
             raise CodecError(f"sh: shape {tuple(sh)} != expected ({hdvs}, {m}, {p}): {name} {got} != {want}")
-    size = 8 * N * (mm * (mm + 1) // 2 + mm + 2 + pp)
+    size = 8 * _belief_layout(N, mm, pp)[-1]
     blob = o["a"]
     if type(blob) is not bytes or len(blob) != size:
         got = len(blob) if type(blob) is bytes else type(blob).__name__
@@ -823,6 +823,16 @@ class BeliefBatch:
         )
 
 
+def _belief_layout(N: int, m: int, p: int) -> tuple[int, int, int, int, int]:
+    """Where each part of a BeliefMessage's packed array ends (``encode_belief_message``): Ω's triangles, q,
+    tr P, the readings, σ — the last is the array's length."""
+    i1 = N * (m * (m + 1) // 2)
+    i2 = i1 + N * m
+    i3 = i2 + N
+    i4 = i3 + N * p
+    return i1, i2, i3, i4, i4 + N
+
+
 def _belief_numbers(envelopes: Sequence[BeliefEnvelope]) -> BeliefBatch:
     """The numbers of ``envelopes`` (one shape) checked together: finite, flags 0/1, ``info`` positive
     definite on every block a message says it knows (symmetric it is by its layout), ``trace`` positive
@@ -830,11 +840,8 @@ def _belief_numbers(envelopes: Sequence[BeliefEnvelope]) -> BeliefBatch:
     n = len(envelopes)
     N, mm, pp = envelopes[0].shape
     T = mm * (mm + 1) // 2
-    i1 = N * T
-    i2 = i1 + N * mm
-    i3 = i2 + N
-    i4 = i3 + N * pp
-    a = np.frombuffer(b"".join(e.blob for e in envelopes), dtype=_F8).reshape(n, i4 + N)
+    i1, i2, i3, i4, size = _belief_layout(N, mm, pp)
+    a = np.frombuffer(b"".join(e.blob for e in envelopes), dtype=_F8).reshape(n, size)
     if not math.isfinite(a.sum()) and not np.isfinite(a).all():  # the sum overflows only near 1e308
         parts = np.split(a, (i1, i2, i3, i4), axis=1)
         bad = next(name for name, part in zip(_BELIEF_PARTS, parts) if not np.isfinite(part).all())

@@ -364,7 +364,9 @@ class _Run:
     """
 
     def __init__(self, spec: _RunSpec, *, progress, on_started, on_ready) -> None:
-        if spec.isolate is None:  # the default: the liar detector in lockstep, not in realtime (REALTIME_ISOLATE)
+        if (
+            spec.isolate is None
+        ):  # the default: the liar detector in lockstep, not in realtime (docs/decisions/liars.md)
             spec = replace(spec, isolate=spec.mode != "realtime")
         if not isinstance(spec.agent_nice, int) or not 0 <= spec.agent_nice <= 19:
             raise ValueError(f"--agent-nice {spec.agent_nice!r}: expected an integer in 0..19")

@@ -60,6 +60,12 @@ def _neighbour(setup, who, k, belief, seed):
     ), (y, s)
 
 
+def _known(setup) -> Belief:
+    """A neighbour with some knowledge: one step of readings from the initial belief."""
+    y1, s1 = _readings(setup, 7, frac=1.0)
+    return ci_diffusion_step(setup.model, Belief.initial(setup.model, setup.shape[0]), [], y1[None], s1[None])
+
+
 def _published(actions):
     return [a.message for a in actions if isinstance(a, (Publish, PublishFinal))]
 
@@ -67,11 +73,8 @@ def _published(actions):
 def test_uses_exactly_the_senders_its_tick_names(setup):
     core = _machine(setup)
     keys = core.keys
-    N = setup.shape[0]
-    start = Belief.initial(setup.model, N)
-    # a neighbour with some knowledge: one step of readings from the initial belief
-    y1, s1 = _readings(setup, 7, frac=1.0)
-    known = ci_diffusion_step(setup.model, start, [], y1[None], s1[None])
+    start = Belief.initial(setup.model, setup.shape[0])
+    known = _known(setup)
     core.on_tick(keys.sensor("a0"), _tick(setup, "a0", 1, senders=("a1",), seed=1, receivers=("a1", "a3")), 0.0)
     out = core.poll(0.0)
     mine = _published(out)
@@ -182,10 +185,8 @@ def test_a_message_whose_numbers_are_bad_is_named_and_the_others_are_used(setup)
     one sender's Ω that is not positive definite is a decode error naming its key; the other sender is fused."""
     core = _machine(setup)
     keys = core.keys
-    N = setup.shape[0]
-    start = Belief.initial(setup.model, N)
-    y1, s1 = _readings(setup, 7, frac=1.0)
-    known = ci_diffusion_step(setup.model, start, [], y1[None], s1[None])
+    start = Belief.initial(setup.model, setup.shape[0])
+    known = _known(setup)
     core.on_tick(keys.sensor("a0"), _tick(setup, "a0", 1, senders=("a1", "a2"), seed=1), 0.0)
     core.poll(0.0)
     good, (ya, sa) = _neighbour(setup, "a1", 1, known, 2)
