@@ -329,7 +329,7 @@ def run_agent_command(args) -> int:
         print(f"itsobs-mesh agent {args.av_id}: error: {exc}", file=sys.stderr)
         return 2
     if why_not:
-        print(f"itsobs-mesh agent {args.av_id}: --nice {args.nice} not applied: {why_not}", file=sys.stderr)
+        print(f"itsobs-mesh agent {args.av_id}: --nice {args.nice}: {why_not}", file=sys.stderr)
     return run_agent(options, on_joined=_print_agent_joined, on_finished=_print_agent_summary)
 
 

@@ -52,7 +52,7 @@ def install_signal_handlers(stop: threading.Event, on_stop: Callable[[], None] |
 
 def lower_priority(nice: int) -> str | None:
     """Lower this process's CPU priority by ``nice`` (1–19) before it starts any thread, so that every
-    thread inherits it; None if it did, else why not (the process runs on, at its priority).
+    thread inherits it; None if it did, else what it did not do and why (the process runs on).
 
     Two settings, because on Linux a thread's nice value counts only against the threads of its own
     *autogroup* (``sched(7)``; one per session, and every runtime process is spawned in a session of
@@ -70,17 +70,33 @@ def lower_priority(nice: int) -> str | None:
     try:
         os.nice(nice)
     except OSError as exc:
-        return f"os.nice({nice}): {exc}"
+        return f"not applied: os.nice({nice}): {exc}"
     group = "/proc/self/autogroup"
-    if os.path.exists(group):
-        try:
-            with open(group) as f:  # "/autogroup-123 nice 0"
-                now = int(f.read().split()[-1])
-            with open(group, "w") as f:
-                f.write(str(min(19, now + nice)))
-        except (OSError, ValueError, IndexError) as exc:
-            return f"{group}: {exc}"
+    now = autogroup_nice()
+    if now is None:
+        # no autogroups in this kernel, or this process sits in a cgroup that sets its CPU share instead
+        # (the file is then empty): the threads' nice is all there is to set
+        return None if not os.path.exists(group) else f"its threads only: {group}: this process is in no autogroup"
+    try:
+        with open(group, "w") as f:
+            f.write(str(min(19, now + nice)))
+    except OSError as exc:
+        return f"its threads only: {group}: {exc}"
     return None
+
+
+def autogroup_nice(pid: int | str = "self") -> int | None:
+    """The nice value of a process's autogroup (``/proc/<pid>/autogroup``: "/autogroup-123 nice 0"); None where
+    the kernel has no autogroups or the process is in none (a cgroup with its own CPU share: the file is empty)."""
+    try:
+        with open(f"/proc/{pid}/autogroup") as f:
+            fields = f.read().split()
+    except OSError:
+        return None
+    try:
+        return int(fields[-1]) if len(fields) == 3 and fields[1] == "nice" else None
+    except ValueError:
+        return None
 
 
 def host_steal_ms() -> float | None:

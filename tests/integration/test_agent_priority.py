@@ -13,32 +13,17 @@ from pathlib import Path
 import pytest
 
 from itsobs_mesh.runtime.launcher import DEDICATED_HOST_AGENT_NICE, run_scenario
+from itsobs_mesh.runtime.process import autogroup_nice, lower_priority
 
 pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[2]
 FIG1 = ROOT / "deploy" / "scenarios" / "paper-fig1.toml"
-AUTOGROUP = Path("/proc/self/autogroup")
-
-
-def _autogroup_writable() -> bool:
-    """Whether this host lets a process lower its autogroup's priority (a kernel with autogroups, /proc
-    writable): where not, ``lower_priority`` says so and the agents run on with their threads' nice only."""
-    code = "from itsobs_mesh.runtime.process import lower_priority; print(lower_priority(1))"
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=30, start_new_session=True
-    )
-    return AUTOGROUP.exists() and out.stdout.strip() == "None"
 
 
 def _nice_of(pid: int) -> int:
     """The nice value of a process's main thread (field 19 of /proc/<pid>/stat)."""
     return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
-
-
-def _group_nice(pid: int) -> int | None:
-    path = Path(f"/proc/{pid}/autogroup")
-    return int(path.read_text().split()[-1]) if path.exists() else None
 
 
 def test_host_steal_is_read_where_the_kernel_gives_it():
@@ -52,23 +37,53 @@ def test_host_steal_is_read_where_the_kernel_gives_it():
 
 def test_lower_priority_sets_the_threads_and_the_autogroup():
     code = (
-        "import os, threading; from itsobs_mesh.runtime.process import lower_priority\n"
-        "why = lower_priority(7); assert why is None or 'autogroup' in why, why\n"
+        "import os, threading; from itsobs_mesh.runtime.process import autogroup_nice, lower_priority\n"
+        "before = autogroup_nice()\n"
+        "why = lower_priority(7)\n"
         "t = threading.Thread(target=lambda: print(os.nice(0))); t.start(); t.join()\n"  # a later thread inherits
-        "print(open('/proc/self/autogroup').read().split()[-1] if os.path.exists('/proc/self/autogroup') else 'none')"
+        "print(before, autogroup_nice(), repr(why))"
     )
     # a session of its own, as the launcher's children: its autogroup is its own, not this test's
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=30, start_new_session=True, check=True
-    ).stdout.split()
-    assert int(out[0]) == min(19, os.nice(0) + 7)
-    if _autogroup_writable():
-        assert int(out[1]) == min(19, _group_nice(os.getpid()) + 7)
+    ).stdout.split(maxsplit=3)
+    threads, before, after, why = int(out[0]), out[1], out[2], out[3].strip()
+    assert threads == min(19, os.nice(0) + 7)
+    if before == "None":  # no autogroup here (none in the kernel, or a cgroup holds the process): threads only
+        assert after == "None" and (why == "None" or "its threads only" in why), out
+    elif why == "None":  # where /proc lets a process lower its own group
+        assert int(after) == min(19, int(before) + 7), out
+    else:
+        assert "its threads only" in why and after == before, out
     for bad in (0, 20, -1):
         with pytest.raises(ValueError, match="--nice"):
-            from itsobs_mesh.runtime.process import lower_priority
-
             lower_priority(bad)
+
+
+def test_a_process_in_no_autogroup_lowers_its_threads_and_says_so():
+    """As on a host whose processes sit in a cgroup with its own CPU share (/proc/<pid>/autogroup empty)."""
+    code = (
+        "import os; from itsobs_mesh.runtime import process\n"
+        "process.autogroup_nice = lambda pid='self': None\n"
+        "why = process.lower_priority(3); print(os.nice(0)); print(why)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=30, start_new_session=True, check=True
+    ).stdout.splitlines()
+    assert int(out[0]) == min(19, os.nice(0) + 3)
+    assert out[1] == (
+        "its threads only: /proc/self/autogroup: this process is in no autogroup"
+        if Path("/proc/self/autogroup").exists()
+        else "None"
+    )
+
+
+def test_autogroup_nice_reads_what_the_kernel_gives():
+    assert autogroup_nice(os.getpid()) == autogroup_nice()
+    assert autogroup_nice(2**22 + 12345) is None  # no such process
+    got = autogroup_nice()
+    if got is not None:
+        assert -20 <= got <= 19
 
 
 @pytest.mark.parametrize(
@@ -82,7 +97,7 @@ def test_agents_run_below_the_world_by_agent_nice(mode, nice):
             time.sleep(0.2)
             for name, pid in info["pids"].items():
                 try:
-                    seen[name] = (_nice_of(pid), _group_nice(pid))
+                    seen[name] = (_nice_of(pid), autogroup_nice(pid))
                 except OSError:
                     pass
 
@@ -103,6 +118,9 @@ def test_agents_run_below_the_world_by_agent_nice(mode, nice):
     base = os.nice(0)
     assert all(nice == min(19, base + want) for nice, _ in agents.values()), seen
     assert seen["world"][0] == base, seen
-    if _autogroup_writable():
-        world_group = seen["world"][1]
-        assert all(group == min(19, world_group + want) for _, group in agents.values()), seen
+    world_group = seen["world"][1]
+    if world_group is not None and all(group is not None for _, group in agents.values()):
+        # every process in a session (an autogroup) of its own, each starting at the same nice: where /proc
+        # lets an agent lower its own, it is ``nice`` below the world's
+        lowered = [group == min(19, world_group + want) for _, group in agents.values()]
+        assert all(lowered) or (want and not any(lowered)), seen
