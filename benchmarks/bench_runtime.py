@@ -30,8 +30,9 @@ plumbing cost no more than the bare round's: the target 0.7 needs the runtime's 
 0.43 x the bare round's.
 
 *Stalls* (``--only stalls``, not in the default run): realtime highway-32 with the world stopped 5 times
-(SIGSTOP, ``--stall-ms``), its late ticks sent back to back (``--catch-up-gap 0``) or 0.5 dt apart (the
-default), alternating: the deadline misses a late world causes.
+(SIGSTOP, ``--stall-ms``), its late ticks sent back to back (``--catch-up-gap 0``), 0.5 dt apart (the
+default) or not caught up at all (``1``: its schedule slips by the lateness), alternating: the deadline
+misses a late world causes.
 
 *Messages*: measured messages per step (world-side count) and deliveries per step (sum of what the
 agents accepted) beside the paper's Table 1 (links × communication rate per step).
@@ -655,6 +656,7 @@ def runtime_stalls(path: Path, steps: int, stalls: int, stall_ms: float, gap: fl
         "avs_with_misses": sum(1 for r in rows if r["deadline_misses"]),
         "stalls": len(done),
         "overruns": res.summary["world_overruns"],
+        "slip_ms": 1000.0 * res.summary["world_clock_slip_s"],
     }
 
 
@@ -771,22 +773,27 @@ def main(argv=None) -> int:
         steps = min(a.rt_steps, 600)
         print(
             f"Stalls: highway-32 realtime, {steps} steps, the world stopped 5 times for {a.stall_ms:g} ms each "
-            f"(SIGSTOP), late ticks sent back to back (--catch-up-gap 0) or {CATCH_UP_GAP} dt apart (the default); "
-            f"{a.reps} alternating runs each"
+            f"(SIGSTOP), late ticks sent back to back (--catch-up-gap 0), 0.5 dt apart, or none caught up (1: the "
+            f"clock slips); the default {CATCH_UP_GAP}; {a.reps} alternating runs each"
         )
-        got: dict[float, list[dict]] = {0.0: [], CATCH_UP_GAP: []}
+        got: dict[float, list[dict]] = {g: [] for g in sorted({0.0, 0.5, 1.0, CATCH_UP_GAP})}
         for _ in range(a.reps):
             for gap in got:
                 r = runtime_stalls(path, steps, 5, a.stall_ms, gap)
                 got[gap].append(r)
                 print(
                     f"  gap {gap:4.2f} dt: deadline misses {r['misses']:5d} (AVs with misses {r['avs_with_misses']:2d}), "
-                    f"late messages {r['late']}, world overruns {r['overruns']}, stalls {r['stalls']}",
+                    f"late messages {r['late']}, world overruns {r['overruns']} (clock slipped {r['slip_ms']:.0f} ms), "
+                    f"stalls {r['stalls']}",
                     flush=True,
                 )
         for gap, rs in got.items():
             ms = sorted(r["misses"] for r in rs)
-            print(f"  gap {gap:4.2f} dt: runs with misses {sum(1 for m in ms if m)} of {len(ms)}, misses {ms}")
+            late = sorted(r["overruns"] for r in rs)
+            print(
+                f"  gap {gap:4.2f} dt: runs with misses {sum(1 for m in ms if m)} of {len(ms)}, misses {ms}, "
+                f"late ticks {late}"
+            )
         out["stalls"] = {str(g): rs for g, rs in got.items()}
     if a.only in (None, "realtime"):
         path = ROOT / "deploy" / "scenarios" / "highway-32.toml"

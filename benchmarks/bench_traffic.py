@@ -112,8 +112,11 @@ def speed(steps: int | None) -> None:
         print(f"   host load average (1 min) during the run: {f.read().split()[0]} on {os.cpu_count()} CPUs")
 
 
-def realtime(steps: int | None, agent_nice: int = 19) -> None:
+def realtime(steps: int | None, agent_nice: int = 19, gap: float | None = None, clocks: int | None = None) -> None:
+    """One realtime dense-32 run (``run --mode realtime --agent-nice``); ``gap``, ``clocks``: the world's
+    ``--catch-up-gap`` (1: its clock slips instead of catching up) and ``--clock-threads`` (None: its defaults)."""
     from child_cpu import ChildCpu
+    from host_steal import STALL_MS, StealSampler, stalls
 
     from itsobs_mesh.runtime.launcher import run_scenario
 
@@ -124,9 +127,11 @@ def realtime(steps: int | None, agent_nice: int = 19) -> None:
     first: dict[str, float] = {}
 
     def ready(info: dict) -> None:  # the clock starts now: CPU spent joining is not the step's
+        first["start"] = time.monotonic()
         children.ready(info)
         first["launcher"] = time.process_time()  # this process: the launcher and its Zenoh router
 
+    sampler = StealSampler().start()
     res = run_scenario(
         path,
         mode="realtime",
@@ -135,8 +140,11 @@ def realtime(steps: int | None, agent_nice: int = 19) -> None:
         run_timeout=300 + 3 * n * s.dt,
         on_ready=ready,
         agent_nice=agent_nice,
+        world_args=[*([] if gap is None else ["--catch-up-gap", str(gap)])]
+        + ([] if clocks is None else ["--clock-threads", str(clocks)]),
     )
     launcher = time.process_time() - first.get("launcher", time.process_time())
+    host = stalls(sampler.stop(), first.get("start", 0.0), time.monotonic())
     d = res.summary
     misses = sum(r.get("deadline_misses") or 0 for r in d["per_av"].values())
     delivered = sum(r.get("received") or 0 for r in d["per_av"].values()) + misses
@@ -144,13 +152,14 @@ def realtime(steps: int | None, agent_nice: int = 19) -> None:
     agents = children.total() - world
     print(
         f"\n== realtime: run {s.name} --mode realtime, {d['steps']} steps at {1 / s.dt:.0f} Hz, {len(s.av_ids)} AV processes "
-        f"(agents at nice +{res.summary['agent_nice']})"
+        f"(agents at nice +{res.summary['agent_nice']}, world --catch-up-gap {'default' if gap is None else gap}, "
+        f"--clock-threads {'default' if clocks is None else clocks})"
     )
     print(
         f"   world overruns (ticks late by > dt/2): {d['world_overruns']} of {d['steps']} "
         f"({100 * d['world_overruns'] / max(d['steps'], 1):.1f} %), {d['world_overruns_after_steal']} of them after the "
         f"hypervisor took >= 20 ms of CPU from this VM just before their span; its clock held {d['ticks_per_s']:.1f} Hz = "
-        f"{d['ticks_per_s'] * s.dt:.2f}× 20 Hz (first tick to last); fan-out max {d['world_fanout_max_ms']:.1f} ms; "
+        f"{d['ticks_per_s'] * s.dt:.2f}× 20 Hz (first tick to last; its schedule slipped {1000 * d['world_clock_slip_s']:.0f} ms); fan-out max {d['world_fanout_max_ms']:.1f} ms; "
         f"late spans {d['world_overrun_spans'][:8]}"
     )
     print(
@@ -164,6 +173,11 @@ def realtime(steps: int | None, agent_nice: int = 19) -> None:
         f"{1000 * agents / max(d['steps'], 1):.1f} ms, launcher + router {1000 * launcher / max(d['steps'], 1):.1f} ms "
         f"= {(world + agents + launcher) / max(d['steps'], 1) / (2 * s.dt):.2f}× the {2000 * s.dt:.0f} ms two cores "
         "have per step"
+    )
+    print(
+        f"   the host's stalls in the run (a vCPU stopped >= {STALL_MS:g} ms, /proc/stat steal): {host['stalls']} "
+        f"({host['stalls_all_cpus']} of every vCPU at once); steal {100 * (host['steal_fraction'] or 0):.1f} % of "
+        f"the vCPUs' time"
     )
     with open("/proc/loadavg") as f:
         print(f"   host load average (1 min) at the end: {f.read().split()[0]} on {os.cpu_count()} CPUs")
@@ -261,6 +275,19 @@ def main() -> int:
         default=19,
         help="realtime: run --agent-nice (default 19: this host runs nothing else)",
     )
+    ap.add_argument(
+        "--catch-up-gap",
+        type=float,
+        action="append",
+        help="realtime: the world's --catch-up-gap; given more than once, runs alternate between them (--reps each)",
+    )
+    ap.add_argument(
+        "--clock-threads",
+        type=int,
+        action="append",
+        help="realtime: the world's --clock-threads; given more than once, runs alternate between them",
+    )
+    ap.add_argument("--reps", type=int, default=1, help="realtime: runs per --catch-up-gap and --clock-threads")
     args = ap.parse_args()
     parts = args.only or ["merge", "dense", "speed", "agent", "realtime"]
     for name in ("merge", "dense"):
@@ -271,7 +298,10 @@ def main() -> int:
     if "agent" in parts:
         agent(args.steps)
     if "realtime" in parts:
-        realtime(args.steps, args.agent_nice)
+        for _ in range(args.reps):
+            for gap in args.catch_up_gap or [None]:
+                for clocks in args.clock_threads or [None]:
+                    realtime(args.steps, args.agent_nice, gap, clocks)
     return 0
 
 

@@ -40,13 +40,21 @@ def add_world(sub) -> None:
         type=float,
         default=None,
         help="realtime: a world behind its clock sends its late ticks at least this fraction of dt "
-        "apart (default: runtime.world_node.CATCH_UP_GAP; 0: back to back)",
+        "apart (default: runtime.world_node.CATCH_UP_GAP; 0: back to back; 1: it never catches up, its "
+        "schedule slips by the lateness)",
+    )
+    p.add_argument(
+        "--clock-threads",
+        type=int,
+        default=None,
+        help="realtime: clock threads, each on a CPU of its own, the first awake sending the due tick "
+        "(default: runtime.world_node.CLOCK_THREADS; 1: one, on no CPU in particular)",
     )
     p.set_defaults(func=run_world_command)
 
 
 def run_world_command(args) -> int:
-    from itsobs_mesh.runtime.world_node import CATCH_UP_GAP, WorldOptions, run_world
+    from itsobs_mesh.runtime.world_node import CATCH_UP_GAP, CLOCK_THREADS, WorldOptions, run_world
 
     return run_world(
         WorldOptions(
@@ -63,6 +71,7 @@ def run_world_command(args) -> int:
             join_timeout=args.join_timeout,
             deadline_fraction=args.deadline_fraction,
             catch_up_gap=CATCH_UP_GAP if args.catch_up_gap is None else args.catch_up_gap,
+            clock_threads=CLOCK_THREADS if args.clock_threads is None else args.clock_threads,
         )
     )
 

@@ -72,6 +72,13 @@ HOST_STEAL_MS = 20.0
 # (highway-32, the world stopped 5 times): deadline misses per run with the late ticks back to back
 # (``--catch-up-gap 0``) / 0.5 dt apart — 60 ms stops: 50, 75, 216 / 0, 0, 28; 150 ms stops: 1896, 1898 / 0, 37.
 CATCH_UP_GAP = 0.5
+# realtime: clock threads, each pinned to a CPU of its own (as many as the process may use, at most this many);
+# the first awake sends the due tick.  A timer fires on the CPU its thread slept on, and the hypervisor of a
+# busy VM stopped one vCPU at a time, mostly for 100 ms (benchmarks/host_steal.py: 32 one-vCPU stalls against 5
+# of both in 100 s): a thread on the other vCPU is then on time.  On a host that stole nothing, dense-32 at
+# 20 Hz (bench_traffic.py --only realtime --clock-threads 1 --clock-threads 2): 0 late ticks either way, in
+# 5 runs each (docs/decisions/traffic-runtime.md); the gain under steal is not measured side by side.
+CLOCK_THREADS = 2
 
 
 class WorldProcess:
@@ -88,6 +95,7 @@ class WorldProcess:
         join_timeout: float = 120.0,
         deadline_fraction: float = 1.0,
         catch_up_gap: float = CATCH_UP_GAP,
+        clock_threads: int = CLOCK_THREADS,
     ):
         if mode not in MODES:
             raise ValueError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -96,6 +104,9 @@ class WorldProcess:
         if not 0 <= catch_up_gap <= 1:
             raise ValueError(f"--catch-up-gap {catch_up_gap}: expected a number in [0, 1]")
         self.catch_up_gap = catch_up_gap
+        if clock_threads < 1:
+            raise ValueError(f"--clock-threads {clock_threads}: expected at least 1")
+        self.clock_threads = clock_threads
         self.scenario = scenario
         self.keys = keys
         self.mode = mode
@@ -128,6 +139,7 @@ class WorldProcess:
         self.overruns = 0
         self.overruns_after_steal = 0  # of them, late after the host took CPU from this machine (HOST_STEAL_MS)
         self.overrun_spans: list[list[int]] = []  # [first, last] step of each run of late ticks (bounded)
+        self.clock_slip_s = 0.0  # realtime, catch_up_gap 1: how far the clock's schedule moved for its late ticks
         self.fanout_max_s = 0.0  # longest time from a tick's first to its last sensor put
         self.fanout_slow: list[int] = []  # realtime: steps whose fan-out took more than a quarter of dt
         self.stalls = 0
@@ -358,6 +370,7 @@ class WorldProcess:
             "world_overruns": self.overruns,
             "world_overruns_after_steal": self.overruns_after_steal,
             "world_overrun_spans": self.overrun_spans,
+            "world_clock_slip_s": self.clock_slip_s,
             "world_fanout_max_ms": 1000.0 * self.fanout_max_s,
             "world_fanout_slow_steps": list(self.fanout_slow),
             "world_stalls": self.stalls,
@@ -521,51 +534,106 @@ class WorldProcess:
 
     def _steps(self, sensor_pubs, truth_pub) -> None:
         self.t_start = time.monotonic()
-        dt = self.scenario.dt
-        last_tick = -math.inf
-        steal = host_steal_ms() if self.mode == "realtime" else None
-        span_stolen = False  # whether the current span of late ticks began after host steal
-        nxt = self._prepare_step()
-        for k in range(1, self.steps + 1):
-            if self.stop.is_set():
-                return
-            if self.mode == "realtime":
-                nominal = self.t_start + (k - 1) * dt
-                # a late world catches up, but no faster than a tick every catch_up_gap·dt: the AVs end a
-                # step's wait for their neighbours at the next tick, so ticks sent back to back would make
-                # every AV miss every neighbour
-                wait = max(nominal, last_tick + self.catch_up_gap * dt) - time.monotonic()
-                if wait > 0 and self.stop.wait(wait):
+        self._last_tick = -math.inf
+        self._steal = host_steal_ms() if self.mode == "realtime" else None
+        self._span_stolen = False  # whether the current span of late ticks began after host steal
+        self._next_k = 1
+        self._nxt = self._prepare_step()
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        if self.mode != "realtime" or self.clock_threads < 2 or len(cpus) < 2:
+            for k in range(1, self.steps + 1):
+                if self.stop.is_set() or not self._await_due(k):
                     return
-                now_steal = host_steal_ms() if steal is not None else None
-                if time.monotonic() - nominal > 0.5 * dt:
-                    self.overruns += 1
-                    spans = self.overrun_spans
-                    if not (spans and spans[-1][1] == k - 1):  # a span starts: steal in the interval just before?
-                        span_stolen = now_steal is not None and now_steal - steal >= HOST_STEAL_MS
-                    # the ticks that catch up after the first late one are late too: theirs is the span's cause
-                    self.overruns_after_steal += span_stolen
-                    if spans and spans[-1][1] == k - 1:
-                        spans[-1][1] = k
-                    elif len(spans) < MAX_OVERRUN_SPANS:
-                        spans.append([k, k])
-                else:
-                    steal = now_steal
-            if k in self.faults.schedule:  # executed by the launcher, announced before the tick
-                self.faults.apply_due(self.session, k)
-            self._publish(nxt, sensor_pubs, truth_pub)
-            last_tick = time.monotonic()  # the fan-out's end: its last AV, too, gets CATCH_UP_GAP·dt
-            self._drain()
-            self.tick_times.append(last_tick)
-            cpu = time.process_time()
-            if len(self.tick_cpu) < 2:
-                self.tick_cpu.append(cpu)
+                self._tick(k, sensor_pubs, truth_pub)
+                if self.mode == "lockstep":
+                    self._barrier(k)
+            return
+        # realtime on a host of several CPUs: a clock thread on each of clock_threads CPUs, each sleeping until
+        # the next tick is due, and the first awake sends it (and prepares the one after).  A timer fires on the
+        # CPU its thread slept on, and a virtual machine's host stops one vCPU for 100 ms at times: a thread on
+        # the other is then on time (docs/decisions/traffic-runtime.md)
+        lock = threading.Lock()
+        failed: list[BaseException] = []
+
+        def clock(cpu: int) -> None:
+            try:
+                os.sched_setaffinity(0, {cpu})  # this thread only
+            except OSError as exc:
+                log.debug("world: clock thread not pinned to CPU %d: %s", cpu, exc)
+            while not self.stop.is_set():
+                k = self._next_k
+                if k > self.steps or not self._await_due(k):
+                    return
+                with lock:
+                    if self._next_k != k:  # another clock thread sent it
+                        continue
+                    try:
+                        self._tick(k, sensor_pubs, truth_pub)
+                    except BaseException as exc:
+                        failed.append(exc)
+                        self.stop.set()
+                        return
+                    self._next_k = k + 1
+
+        threads = [
+            threading.Thread(target=clock, args=(cpu,), name=f"clock-{cpu}", daemon=True)
+            for cpu in cpus[: self.clock_threads]
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if failed:
+            raise failed[0]
+
+    def _await_due(self, k: int) -> bool:
+        """Realtime: sleep until tick k is due; False if the run was stopped meanwhile."""
+        if self.mode != "realtime":
+            return True
+        dt = self.scenario.dt
+        nominal = self.t_start + self.clock_slip_s + (k - 1) * dt
+        # a late world catches up, but no faster than a tick every catch_up_gap·dt: the AVs end a step's wait for
+        # their neighbours at the next tick, so ticks sent back to back would make every AV miss every neighbour.
+        # At 1 it never catches up: its schedule slips by the lateness of a late tick, the next one due dt after it
+        due = nominal if self.catch_up_gap >= 1.0 else max(nominal, self._last_tick + self.catch_up_gap * dt)
+        wait = due - time.monotonic()
+        return not (wait > 0 and self.stop.wait(wait))
+
+    def _tick(self, k: int, sensor_pubs, truth_pub) -> None:
+        """Send tick k (prepared by the tick before), take the AVs' messages that came, prepare tick k+1;
+        realtime: count the tick late if it is more than dt/2 behind its schedule."""
+        if self.mode == "realtime":
+            dt = self.scenario.dt
+            now_steal = host_steal_ms() if self._steal is not None else None
+            late = time.monotonic() - (self.t_start + self.clock_slip_s + (k - 1) * dt)
+            if late > 0.5 * dt:
+                self.overruns += 1
+                if self.catch_up_gap >= 1.0:
+                    self.clock_slip_s += late
+                spans = self.overrun_spans
+                if not (spans and spans[-1][1] == k - 1):  # a span starts: steal in the interval just before?
+                    self._span_stolen = now_steal is not None and now_steal - self._steal >= HOST_STEAL_MS
+                # the ticks that catch up after the first late one are late too: theirs is the span's cause
+                self.overruns_after_steal += self._span_stolen
+                if spans and spans[-1][1] == k - 1:
+                    spans[-1][1] = k
+                elif len(spans) < MAX_OVERRUN_SPANS:
+                    spans.append([k, k])
             else:
-                self.tick_cpu[1] = cpu
-            if k < self.steps:
-                nxt = self._prepare_step()
-            if self.mode == "lockstep":
-                self._barrier(k)
+                self._steal = now_steal
+        if k in self.faults.schedule:  # executed by the launcher, announced before the tick
+            self.faults.apply_due(self.session, k)
+        self._publish(self._nxt, sensor_pubs, truth_pub)
+        self._last_tick = time.monotonic()  # the fan-out's end: its last AV, too, gets CATCH_UP_GAP·dt
+        self._drain()
+        self.tick_times.append(self._last_tick)
+        cpu = time.process_time()
+        if len(self.tick_cpu) < 2:
+            self.tick_cpu.append(cpu)
+        else:
+            self.tick_cpu[1] = cpu
+        if k < self.steps:
+            self._nxt = self._prepare_step()
 
     def _barrier(self, k: int) -> None:
         """Lockstep: wait until every live AV has published its message of step k."""
@@ -652,6 +720,7 @@ class WorldOptions:
     join_timeout: float = 120.0
     deadline_fraction: float = 1.0
     catch_up_gap: float = CATCH_UP_GAP
+    clock_threads: int = CLOCK_THREADS
 
 
 def run_world(options: WorldOptions) -> int:
@@ -675,6 +744,7 @@ def run_world(options: WorldOptions) -> int:
             o.join_timeout,
             o.deadline_fraction,
             o.catch_up_gap,
+            o.clock_threads,
         )
         conf = o.endpoints.config()
     except (ValueError, OSError) as exc:

@@ -3,6 +3,12 @@ went on without (``SensorReading.skipped``), so that their neighbours stop waiti
 
 from __future__ import annotations
 
+import os
+import threading
+import time
+
+import pytest
+
 from itsobs_mesh.runtime import codec
 from itsobs_mesh.runtime.keys import Keys
 from itsobs_mesh.runtime.world_node import WorldProcess
@@ -95,6 +101,69 @@ def test_catch_up_gap_zero_sends_the_late_ticks_back_to_back(load):
     wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", steps=8, catch_up_gap=0.0)
     sent = _late_world_ticks(wp)
     assert sent[5] - sent[4] < 0.25 * wp.scenario.dt  # ticks 4 and 5 were both overdue
+
+
+def test_catch_up_gap_one_slips_the_clock_by_the_lateness(load):
+    """At 1 the world never catches up: the late tick moves its schedule, and the ticks after it come every
+    dt and on time again — one late tick for one stall, the run that much longer (``world_clock_slip_s``)."""
+    wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", steps=12, catch_up_gap=1.0)
+    dt = wp.scenario.dt
+    sent = _late_world_ticks(wp)
+    gaps = [sent[k + 1] - sent[k] for k in range(4, 12)]
+    assert all(g >= 0.8 * dt for g in gaps), gaps  # from the late tick 4 on, a dt each: no catching up
+    assert sent[4] - sent[3] > 4 * dt
+    assert wp.overruns == 1 and wp.overrun_spans == [[4, 4]]
+    assert 3 * dt < wp.clock_slip_s < 5 * dt
+    assert wp.result()["world_clock_slip_s"] == wp.clock_slip_s
+
+
+class _LateTimer(threading.Event):
+    """The world's stop event, whose timed waits on one thread oversleep by ``late`` s once, from ``after`` s on
+    (as a timer on a vCPU the host stopped)."""
+
+    def __init__(self, thread: str, after: float, late: float):
+        super().__init__()
+        self.thread, self.at, self.late, self.fired = thread, time.monotonic() + after, late, False
+
+    def wait(self, timeout=None):
+        got = super().wait(timeout)
+        if not got and not self.fired and threading.current_thread().name == self.thread and time.monotonic() > self.at:
+            self.fired = True
+            return super().wait(self.late)
+        return got
+
+
+def _ticks_with_a_late_timer(load, clock_threads: int, thread: str) -> tuple[WorldProcess, dict[int, str]]:
+    wp = WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", steps=24, clock_threads=clock_threads)
+    wp.stop = _LateTimer(thread, after=0.3, late=4 * wp.scenario.dt)
+    by: dict[int, str] = {}
+    publish = wp._publish
+
+    def named(prepared, sensor_pubs, truth_pub):
+        by[prepared[0]] = threading.current_thread().name
+        publish(prepared, sensor_pubs, truth_pub)
+
+    wp._publish = named
+    wp._steps({a: _Pub() for a in wp.ids}, _Pub())
+    return wp, by
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_a_clock_thread_on_another_cpu_sends_the_tick_whose_timer_fired_late(load):
+    """Realtime on two CPUs: a clock thread on each, the first awake sends the due tick.  One thread's timer
+    firing 4 dt late (its vCPU stopped by the host) delays no tick; with one clock thread it does."""
+    first = f"clock-{sorted(os.sched_getaffinity(0))[0]}"
+    wp, by = _ticks_with_a_late_timer(load, 2, first)
+    assert wp.stop.fired and sorted(by) == list(range(1, 25)) and wp.k == 24  # each tick once, in order
+    assert set(by.values()) <= {f"clock-{c}" for c in sorted(os.sched_getaffinity(0))[:2]}
+    assert wp.overruns == 0, wp.overrun_spans
+    one, _ = _ticks_with_a_late_timer(load, 1, threading.current_thread().name)
+    assert one.stop.fired and one.overruns >= 1
+
+
+def test_clock_threads_must_be_at_least_one(load):
+    with pytest.raises(ValueError, match="--clock-threads 0"):
+        WorldProcess(load("paper-fig1"), Keys("t"), mode="realtime", clock_threads=0)
 
 
 def test_a_forged_final_does_not_rewrite_the_worlds_score(load):
