@@ -105,6 +105,8 @@ class NeighbourGate:
     flagged: dict[int, int] = field(default_factory=dict)  # j -> steps with at least one dropped block
     peak: float = 0.0  # the largest ‖ν‖² / threshold seen: how near an honest run came to being gated
     _cache: dict = field(default_factory=dict, repr=False)
+    _by_sources: dict = field(default_factory=dict, repr=False)  # _of_sources
+    _by_reader: dict = field(default_factory=dict, repr=False)  # _predicted
     _s_key: tuple | None = field(default=None, repr=False)  # the sources whose scales _s_all holds
     _s_all: np.ndarray | None = field(default=None, repr=False)
     _calls: int = field(default=0, repr=False)  # steps judged (the clock of the scales' memory)
@@ -200,10 +202,39 @@ class NeighbourGate:
         hit = self._cache.get(key)
         if hit is not None and hit[0] is A and all(c is q.C and r is q.R for (c, r), (_, q) in zip(hit[1], sources)):
             return hit[2]
+        N = self.N
+        S = len(sources)
+        CAT, G, sensed, noise = self._of_sources(A, sources)
+        pred = np.empty((len(js), S * N))
+        for t, (_, q) in enumerate(sources):
+            pred[:, t * N : (t + 1) * N] = noise[t]
+            if self.error_cov is not None:
+                for row, j in enumerate(js):
+                    pred[row, t * N : (t + 1) * N] += self._predicted(A, j, q.C)
+        ls = np.array([l for l, _ in sources])
+        jarr = np.array(js)
+        judged = np.repeat((jarr[:, None] != ls[None, :]) & (jarr != me)[:, None], N, axis=1) & sensed[None, :]
+        me_row = js.index(me)
+        safe = np.where(pred[me_row] > 0, pred[me_row], 1.0)
+        ratio = np.where(pred[me_row] > 0, pred / safe, 1.0)
+        stacked = (CAT, G, pred, ratio, sensed, judged, me_row)
+        if len(self._cache) > 64:  # fault states come and go: keep the cache small
+            self._cache.clear()
+        self._cache[key] = (A, [(q.C, q.R) for _, q in sources], stacked)
+        return stacked
+
+    def _of_sources(self, A: np.ndarray, sources: list):
+        """What depends on the sensing AVs alone, cached per set of sources: (C_all·A_big)ᵀ, G, "sensed",
+        and each source's tr R per HDV (S, N).  Messages missed at random make many heard sets of few
+        sources; a heard set not seen lately then costs little (docs/decisions/traffic-runtime.md)."""
+        key = tuple(l for l, _ in sources)
+        hit = self._by_sources.get(key)
+        if hit is not None and hit[0] is A and all(c is q.C and r is q.R for (c, r), (_, q) in zip(hit[1], sources)):
+            return hit[2]
         N, m = self.N, self.m
         S = len(sources)
         Cs, Gs = [], []
-        pred = np.zeros((len(js), S * N))
+        noise = np.zeros((S, N))
         for t, (_, q) in enumerate(sources):
             rows = np.abs(q.C.reshape(q.C.shape[0], N, m)).sum(axis=2) > 0  # (p, N)
             g = np.zeros((q.C.shape[0], S * N))
@@ -211,28 +242,34 @@ class NeighbourGate:
             Cs.append(q.C)
             Gs.append(g)
             for h in range(N):
-                r_h = float(np.trace(q.R[np.ix_(rows[:, h], rows[:, h])]))
-                pred[:, t * N + h] = r_h
-                if self.error_cov is not None and rows[:, h].any():
-                    C_h = q.C[rows[:, h]][:, h * m : (h + 1) * m]
-                    A_h, Q_h = A[h], self.process_noise[h]
-                    for row, j in enumerate(js):
-                        M = A_h @ self.error_cov[j, h] @ A_h.T + Q_h  # covariance of C_h's argument (docstring)
-                        pred[row, t * N + h] += float(np.trace(C_h @ M @ C_h.T))
+                noise[t, h] = float(np.trace(q.R[np.ix_(rows[:, h], rows[:, h])]))
         G = np.vstack(Gs)
-        sensed = G.any(axis=0)
-        A_big = block_diagonal(A)
-        ls = np.array([l for l, _ in sources])
-        jarr = np.array(js)
-        judged = np.repeat((jarr[:, None] != ls[None, :]) & (jarr != me)[:, None], N, axis=1) & sensed[None, :]
-        me_row = js.index(me)
-        safe = np.where(pred[me_row] > 0, pred[me_row], 1.0)
-        ratio = np.where(pred[me_row] > 0, pred / safe, 1.0)
-        stacked = (np.ascontiguousarray((np.vstack(Cs) @ A_big).T), G, pred, ratio, sensed, judged, me_row)
-        if len(self._cache) > 64:  # fault states come and go: keep the cache small
-            self._cache.clear()
-        self._cache[key] = (A, [(q.C, q.R) for _, q in sources], stacked)
-        return stacked
+        out = (np.ascontiguousarray((np.vstack(Cs) @ block_diagonal(A)).T), G, G.any(axis=0), noise)
+        if len(self._by_sources) > 256:
+            self._by_sources.clear()
+        self._by_sources[key] = (A, [(q.C, q.R) for _, q in sources], out)
+        return out
+
+    def _predicted(self, A: np.ndarray, j: int, C: np.ndarray) -> np.ndarray:
+        """(N,): tr(C_h (A_h P_jh A_hᵀ + Q_h) C_hᵀ) per HDV h that C senses (0 elsewhere): what AV j's error
+        adds to a reading of C's innovation against j's prediction (the docstring's M), cached per (j, C)."""
+        key = (j, id(C))
+        hit = self._by_reader.get(key)
+        if hit is not None and hit[0] is A and hit[1] is C:
+            return hit[2]
+        N, m = self.N, self.m
+        rows = np.abs(C.reshape(C.shape[0], N, m)).sum(axis=2) > 0
+        out = np.zeros(N)
+        for h in range(N):
+            if rows[:, h].any():
+                C_h = C[rows[:, h]][:, h * m : (h + 1) * m]
+                A_h = A[h]
+                M = A_h @ self.error_cov[j, h] @ A_h.T + self.process_noise[h]  # covariance of C_h's argument
+                out[h] = float(np.trace(C_h @ M @ C_h.T))
+        if len(self._by_reader) > 4096:
+            self._by_reader.clear()
+        self._by_reader[key] = (A, C, out)
+        return out
 
 
 def _sources(meas: Mapping[int, Measurement]) -> list[tuple[int, Measurement]]:

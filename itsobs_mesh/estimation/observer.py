@@ -172,6 +172,7 @@ class StepPlans:
         self.params = params
         self.i = i
         self._K = block_diagonal(params.K[i])
+        self._A = block_diagonal(params.A)
         self._allowed = frozenset(neighbours(params, i)) | {i}
         self._plans: dict[tuple, _Plan] = {}
 
@@ -182,11 +183,18 @@ class StepPlans:
             return plan
         p, dim = self.params, self.params.dim
         w = renormalised_weights(p, self.i, usable)
-        P = np.hstack([block_diagonal(w[:, t, None, None] * p.A) for t in range(len(usable))])
+        # P's block t is blockdiag(A)·diag(w[:, t] per state), so F·P is (F·blockdiag(A)) scaled column-wise:
+        # one (dim, dim) product per case, not one per heard AV.  A case not seen lately (messages missed at
+        # random) then costs about what a step does, not several (docs/decisions/traffic-runtime.md)
+        scale = np.repeat(w.T, p.m, axis=1)  # (len(usable), dim): w[h, t] on HDV h's states
         Cs = [measurements[j].C for j in used]
-        F = np.eye(dim) - self._K @ sum((C.T @ C for C in Cs), np.zeros((dim, dim)))
+        FA = self._A
+        if Cs:
+            FA = FA - self._K @ (sum(C.T @ C for C in Cs) @ self._A)
+        P = (self._A[:, None, :] * scale[None]).reshape(dim, -1)
+        M = (FA[:, None, :] * scale[None]).reshape(dim, -1)
         G = np.hstack([self._K @ C.T for C in Cs]) if Cs else np.zeros((dim, 0))
-        plan = _Plan(usable, used, tuple(Cs), w, P, F @ P, G)
+        plan = _Plan(usable, used, tuple(Cs), w, P, M, G)
         if len(self._plans) >= self.MAX_PLANS:
             self._plans.clear()
         self._plans[key] = plan
