@@ -195,3 +195,50 @@ def test_the_gates_structure_does_not_depend_on_the_order_of_its_inputs(load):
     entry = dict(g._cache)
     g.filter(p.A, 2, est, meas)
     assert g._cache.keys() == entry.keys() and all(g._cache[k] is entry[k] for k in entry)
+
+
+def test_the_gates_structure_from_its_caches_equals_a_fresh_one(load):
+    """Missed messages make many heard sets; the gate builds each from caches per set of sources and per
+    (AV, sensor).  Whatever it met before, a heard set's structure equals the one a fresh gate builds, and
+    the predicted traces equal tr R_h + tr(C_h (A_h P_jh A_hᵀ + Q_h) C_hᵀ) computed here directly."""
+    from itertools import combinations
+
+    from itsobs_mesh.design import simple_design
+    from itsobs_mesh.sim.world import sensor_models
+
+    s = load("paper-fig1")
+    p = simple_design(s).params(s)
+    assert p.error_cov is not None and p.process_noise is not None
+    sens = sensor_models(s)
+    n, N, m = len(s.av_ids), p.N, p.m
+    me = 1
+    q = {
+        j: Measurement(np.zeros(sens[a].C.shape[0]), sens[a].C, sens[a].R)
+        for j, a in enumerate(s.av_ids)
+        if a in sens  # c senses nothing
+    }
+    others = [j for j in range(n) if j != me]
+    cases = [
+        (tuple(sorted({me, *js})), tuple(sorted({me, *ls})))
+        for r in range(len(others) + 1)
+        for js in combinations(others, r)
+        for ls in combinations(others, max(0, r - 1))
+    ]
+    warm = NeighbourGate.for_params(p)
+    for js, ls in cases + cases[::-1]:
+        sources = [(l, q[l]) for l in ls if l in q]
+        if not sources:
+            continue
+        got = warm._stacked(p.A, me, js, sources)
+        fresh = NeighbourGate.for_params(p)._stacked(p.A, me, js, sources)
+        for a, b in zip(got, fresh):
+            assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
+        pred = got[2]
+        for t, (_, ql) in enumerate(sources):
+            rows = np.abs(ql.C.reshape(ql.C.shape[0], N, m)).sum(axis=2) > 0
+            for h in range(N):
+                C_h = ql.C[rows[:, h]][:, h * m : (h + 1) * m]
+                for row, j in enumerate(js):
+                    M = p.A[h] @ p.error_cov[j, h] @ p.A[h].T + p.process_noise[h]
+                    want = np.trace(ql.R[np.ix_(rows[:, h], rows[:, h])]) + np.trace(C_h @ M @ C_h.T)
+                    assert pred[row, t * N + h] == pytest.approx(want, rel=1e-12, abs=1e-15)
