@@ -185,7 +185,7 @@ class StepPlans:
         w = renormalised_weights(p, self.i, usable)
         # P's block t is blockdiag(A)·diag(w[:, t] per state), so F·P is (F·blockdiag(A)) scaled column-wise:
         # one (dim, dim) product per case, not one per heard AV.  A case not seen lately (messages missed at
-        # random) then costs about what a step does, not several (docs/decisions/traffic-runtime.md)
+        # random) then costs a fraction of what it did (docs/decisions/traffic-runtime.md)
         scale = np.repeat(w.T, p.m, axis=1)  # (len(usable), dim): w[h, t] on HDV h's states
         Cs = [measurements[j].C for j in used]
         FA = self._A

@@ -381,7 +381,9 @@ def test_a_forged_fault_in_the_plain_layout_is_an_event_and_is_overridden(tmp_pa
     from itsobs_mesh.runtime.keys import Keys
     from itsobs_mesh.runtime.session import make_config, open_session
 
-    path = _shortened(tmp_path, "paper-fig1", 200, faults="")
+    # long enough that the forger (a session of its own, 0.8 s) puts while the run goes on: a lockstep fig1 run
+    # steps ~360 times a second on a fast host, and 200 steps ended before the forged put
+    path = _shortened(tmp_path, "paper-fig1", 3000, faults="")
     scn = load_scenario(path)
     design = simple_design(scn)
     seq = 10**6
