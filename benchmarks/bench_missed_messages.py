@@ -8,7 +8,7 @@ lasted to the end of the run (docs/decisions/traffic-runtime.md).  This benchmar
 that loop, in-process and without processes or Zenoh: ``simulate`` of a scenario as shipped, and of the same
 scenario with a ``loss`` fault of probability ``--p`` on every link from step 1, alternating, the liar detector
 off as in a realtime run.  It prints the CPU time per AV and step of each and their ratio (the whole
-simulation's: the lossy side includes simulate's own loss draws, some 2 µs per arc and step).
+simulation's: the lossy side includes simulate's own loss draws, ~17 µs per arc and step under cProfile).
 
     python benchmarks/bench_missed_messages.py                 # highway-32, 300 steps, p = 0.3, 2 reps
     python benchmarks/bench_missed_messages.py --scenario platoon-16 --p 0.1
