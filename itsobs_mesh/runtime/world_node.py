@@ -71,7 +71,7 @@ HOST_STEAL_MS = 20.0
 # the next tick, ``AgentCore._realtime_wait``).  Measured with ``benchmarks/bench_runtime.py --only stalls``
 # (highway-32, the world stopped 5 times): deadline misses per run with the late ticks back to back
 # (``--catch-up-gap 0``) / 0.5 dt apart — 60 ms stops: 50, 75, 216 / 0, 0, 28; 150 ms stops: 1896, 1898 / 0, 37;
-# since heard sets are cheap (docs/decisions/traffic-runtime.md), 60 ms stops: 298, 9, 163 / 0, 0 (1: slip, 0, 0).
+# since heard sets are cheap (docs/decisions/traffic-runtime.md), 60 ms stops: 0, 9 / 0, 0 (1, the clock slips: 0, 0).
 CATCH_UP_GAP = 0.5
 # realtime: clock threads, each pinned to a CPU of its own (as many as the process may use, at most this many);
 # the first awake sends the due tick.  A timer fires on the CPU its thread slept on, and the hypervisor of a
