@@ -17,28 +17,24 @@ simulation's: the lossy side includes simulate's own loss draws, ~17 µs per arc
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
-import tempfile
 import time
-import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from itsobs_mesh.design import simple_design  # noqa: E402
-from itsobs_mesh.scenario import load_scenario  # noqa: E402
+from itsobs_mesh.scenario import FaultSpec, Scenario, load_scenario  # noqa: E402
 from itsobs_mesh.sim.simulate import simulate  # noqa: E402
 
 
-def lossy_copy(path: Path, p: float, out_dir: Path) -> Path:
-    """The scenario file with a ``loss`` fault of probability ``p`` on each of its links from step 1."""
-    text = path.read_text()
-    links = tomllib.loads(text)["network"]["links"]
-    faults = "".join(f'\n[[fault]]\nat = 1\nkind = "loss"\nlink = ["{a}", "{b}"]\np = {p}\n' for a, b in links)
-    out = out_dir / path.name
-    out.write_text(text + "\n" + faults)
-    return out
+def lossy(scenario: Scenario, p: float) -> Scenario:
+    """The scenario with a ``loss`` fault of probability ``p`` on each of its links from step 1."""
+    return dataclasses.replace(
+        scenario, faults=tuple(FaultSpec(1, "loss", tuple(l), p=p) for l in scenario.network.links)
+    )
 
 
 def cpu_per_av_step(scenario, design, steps: int) -> float:
@@ -55,22 +51,19 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=2)
     a = ap.parse_args()
     path = ROOT / "deploy" / "scenarios" / f"{a.scenario}.toml"
-    with tempfile.TemporaryDirectory() as tmp:
-        lossless = load_scenario(path)
-        lossy = load_scenario(lossy_copy(path, a.p, Path(tmp)))
-        design = simple_design(lossless)  # the gains do not depend on the faults
-        print(
-            f"{lossless.name}: {len(lossless.av_ids)} AVs, {a.steps} steps, in-process simulate without the liar "
-            f"detector; CPU per AV and step, {a.reps} alternating runs each"
-        )
-        got: dict[str, list[float]] = {"every message": [], f"loss {a.p:g} on every link": []}
-        for _ in range(a.reps):
-            for name, s in zip(got, (lossless, lossy)):
-                got[name].append(cpu_per_av_step(s, design, a.steps))
-                print(f"  {name:28s} {1e3 * got[name][-1]:.3f} ms", flush=True)
-        best = {name: min(v) for name, v in got.items()}
-        base, lost = best.values()
-        print(f"  best of each: {1e3 * base:.3f} / {1e3 * lost:.3f} ms = {lost / base:.2f}× with messages missed")
+    lossless = load_scenario(path)
+    design = simple_design(lossless)  # the gains do not depend on the faults
+    print(
+        f"{lossless.name}: {len(lossless.av_ids)} AVs, {a.steps} steps, in-process simulate without the liar "
+        f"detector; CPU per AV and step, {a.reps} alternating runs each"
+    )
+    got: dict[str, list[float]] = {"every message": [], f"loss {a.p:g} on every link": []}
+    for _ in range(a.reps):
+        for name, s in zip(got, (lossless, lossy(lossless, a.p))):
+            got[name].append(cpu_per_av_step(s, design, a.steps))
+            print(f"  {name:28s} {1e3 * got[name][-1]:.3f} ms", flush=True)
+    base, lost = (min(v) for v in got.values())
+    print(f"  best of each: {1e3 * base:.3f} / {1e3 * lost:.3f} ms = {lost / base:.2f}× with messages missed")
     return 0
 
 

@@ -200,7 +200,7 @@ class NeighbourGate:
         codec's matrix cache hand the same matrix objects every step."""
         key = (me, js, tuple(l for l, _ in sources))
         hit = self._cache.get(key)
-        if hit is not None and hit[0] is A and all(c is q.C and r is q.R for (c, r), (_, q) in zip(hit[1], sources)):
+        if _same_sensors(hit, A, sources):
             return hit[2]
         N = self.N
         S = len(sources)
@@ -229,14 +229,14 @@ class NeighbourGate:
         sources; a heard set not seen lately then costs little (docs/decisions/traffic-runtime.md)."""
         key = tuple(l for l, _ in sources)
         hit = self._by_sources.get(key)
-        if hit is not None and hit[0] is A and all(c is q.C and r is q.R for (c, r), (_, q) in zip(hit[1], sources)):
+        if _same_sensors(hit, A, sources):
             return hit[2]
         N, m = self.N, self.m
         S = len(sources)
         Cs, Gs = [], []
         noise = np.zeros((S, N))
         for t, (_, q) in enumerate(sources):
-            rows = np.abs(q.C.reshape(q.C.shape[0], N, m)).sum(axis=2) > 0  # (p, N)
+            rows = _sensed_rows(q.C, N, m)
             g = np.zeros((q.C.shape[0], S * N))
             g[:, t * N : (t + 1) * N] = rows
             Cs.append(q.C)
@@ -258,7 +258,7 @@ class NeighbourGate:
         if hit is not None and hit[0] is A and hit[1] is C:
             return hit[2]
         N, m = self.N, self.m
-        rows = np.abs(C.reshape(C.shape[0], N, m)).sum(axis=2) > 0
+        rows = _sensed_rows(C, N, m)
         out = np.zeros(N)
         for h in range(N):
             if rows[:, h].any():
@@ -270,6 +270,16 @@ class NeighbourGate:
             self._by_reader.clear()
         self._by_reader[key] = (A, C, out)
         return out
+
+
+def _same_sensors(hit, A: np.ndarray, sources: list) -> bool:
+    """Whether a cache entry (A, [(C, R) per source], value) was built for this A and these sensor matrices."""
+    return hit is not None and hit[0] is A and all(c is q.C and r is q.R for (c, r), (_, q) in zip(hit[1], sources))
+
+
+def _sensed_rows(C: np.ndarray, N: int, m: int) -> np.ndarray:
+    """(p, N): which of C's rows read which HDV."""
+    return np.abs(C.reshape(C.shape[0], N, m)).sum(axis=2) > 0
 
 
 def _sources(meas: Mapping[int, Measurement]) -> list[tuple[int, Measurement]]:
